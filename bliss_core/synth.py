@@ -1,0 +1,199 @@
+"""Synthetic scan collections ("synthetic CAESAR") with ground truth.
+
+Each scan: a realistic adult from Anny (calibrated phenotypes + symmetric local changes), in a perturbed
+A-pose facing a random direction, standing on the floor, captured by the virtual 4-tower scanner. Its ground
+truth, in template topology, goes to `truth/<scan_id>.npz`: the canonical registration, the posed registration
+(in the frame of the scan file as written), the pose vector, phenotypes and local changes.
+
+Scans are assigned to the splits of the method (registered_pca, registered_deform, eval, unregistered);
+scans of the two registered splits also get a `manual` row in the `registrations` table: in a real
+collection an artist would have made them.
+
+Generation is deterministic for a seed (scan i depends only on (seed, i)) and resumable: scans already
+recorded in the workspace are kept and skipped.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bliss_core import skinning
+from bliss_core.errors import ConfigError
+from bliss_core.template import Template
+
+SPLITS = ("registered_pca", "registered_deform", "eval", "unregistered")
+
+
+@dataclass(frozen=True)
+class SynthPreset:
+    """Sizes of a synthetic collection: scans per split, and points per scan."""
+
+    registered_pca: int
+    registered_deform: int
+    eval: int
+    unregistered: int
+    target_points: int
+
+    def split_sizes(self) -> dict[str, int]:
+        return {s: getattr(self, s) for s in SPLITS}
+
+    @property
+    def n_scans(self) -> int:
+        return sum(self.split_sizes().values())
+
+
+PRESETS = {
+    "tiny": SynthPreset(12, 4, 4, 6, 20_000),  # tests: 26 scans of 20k points (k <= 11 needs 12 for the PCA)
+    "small": SynthPreset(20, 20, 30, 100, 100_000),  # the demo
+    "paper": SynthPreset(100, 100, 229, 800, 100_000),  # the paper's protocol (Table 2)
+}
+
+
+@dataclass(frozen=True)
+class PoseSampling:
+    """Realistic scan poses around the A-pose (degrees; normal spreads unless said otherwise)."""
+
+    arm_down_mean: float = 45.0
+    arm_down_sd: float = 5.0
+    shoulder_sd: float = 6.0  # per axis, on top of the arm-down angle
+    elbow_flexion_sd: float = 8.0  # |N(0, sd)|, forearm bending forward
+    leg_out_mean: float = 6.0
+    hip_sd: tuple[float, float, float] = (4.0, 2.0, 3.0)  # per axis
+    knee_flexion_sd: float = 4.0  # |N(0, sd)|, shin bending backward
+    spine_sd: float = 2.0  # per axis, for each spine, neck and head bone
+    placement_sd_m: float = 0.05  # horizontal offset of the body from the scanner's axis
+
+
+def preset(name: str) -> SynthPreset:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown synthetic preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def split_of(index: int, sizes: dict[str, int]) -> str:
+    for split in SPLITS:
+        if index < sizes[split]:
+            return split
+        index -= sizes[split]
+    raise IndexError(index)
+
+
+def scan_id_of(index: int) -> str:
+    return f"scan-{index:05d}"
+
+
+def sample_pose(bone_names, rng: np.random.Generator, p: PoseSampling = PoseSampling()) -> np.ndarray:
+    """A perturbed A-pose with a random facing direction (yaw about z, any angle), as a pose vector.
+
+    Rotations are about canonical axes (see `skinning`); small perturbations are added to the axis-angle
+    vectors, which is accurate enough for sampling.
+    """
+    rot = np.zeros((len(bone_names), 3))
+    idx = bone_names.index
+    deg = np.radians
+    rot[idx("root"), 2] = rng.uniform(-np.pi, np.pi)
+    for side, s in (("L", 1.0), ("R", -1.0)):
+        # left arm lies along +x: +y rotation lowers it; the right arm mirrors (see template_build.a_pose)
+        rot[idx(f"upperarm01.{side}")] = [0.0, s * deg(rng.normal(p.arm_down_mean, p.arm_down_sd)), 0.0]
+        rot[idx(f"upperarm01.{side}")] += deg(rng.normal(0.0, p.shoulder_sd, 3))
+        rot[idx(f"lowerarm01.{side}"), 2] = -s * deg(abs(rng.normal(0.0, p.elbow_flexion_sd)))
+        rot[idx(f"upperleg01.{side}")] = [0.0, -s * deg(p.leg_out_mean), 0.0]
+        rot[idx(f"upperleg01.{side}")] += deg(rng.normal(0.0, p.hip_sd))
+        rot[idx(f"lowerleg01.{side}"), 0] = deg(abs(rng.normal(0.0, p.knee_flexion_sd)))
+    for bone in ("spine01", "spine02", "spine03", "spine04", "spine05", "neck01", "neck02", "neck03", "head"):
+        rot[idx(bone)] = deg(rng.normal(0.0, p.spine_sd, 3))
+    return skinning.pack_pose(rot, np.zeros(3))
+
+
+def _global_transforms(pose: np.ndarray, joints: np.ndarray, parents) -> np.ndarray:
+    import torch
+
+    aa, transl = skinning.unpack_pose(torch.as_tensor(pose[None]), len(parents))
+    a = skinning.forward_kinematics(skinning.axis_angle_to_matrix(aa), torch.as_tensor(joints[None]), parents, transl)
+    return a.numpy()
+
+
+def place_on_floor(verts: np.ndarray, rng: np.random.Generator, sd_m: float) -> np.ndarray:
+    """Translation that puts the lowest vertex on z=0 and the body near the scanner axis (random offset)."""
+    centre = 0.5 * (verts.min(0) + verts.max(0))
+    offset = rng.normal(0.0, sd_m, 2)
+    return np.array([offset[0] - centre[0], offset[1] - centre[1], -verts[:, 2].min()])
+
+
+@dataclass
+class SynthBody:
+    """Everything generated for one scan before it is written."""
+
+    scan_id: str
+    split: str
+    points: np.ndarray  # (P, 3) float32, metres, z up, on the floor
+    canonical_verts: np.ndarray  # (V, 3) template topology
+    posed_verts: np.ndarray  # (V, 3) template topology, in the frame of `points`
+    pose: np.ndarray  # (J*3+3,)
+    phenotypes: np.ndarray
+    local_changes: np.ndarray
+    scan_seconds: float
+
+
+class SynthGenerator:
+    """Generates the scans of one collection (anny loaded once, bodies in small batches)."""
+
+    def __init__(self, template: Template, preset: SynthPreset, seed: int, scanner_config=None,
+                 pose_sampling: PoseSampling = PoseSampling()):
+        from bliss_core.anny_body import AnnyBodies
+        from bliss_core.scanner import ScannerConfig
+        from bliss_core.template_build import body_component
+
+        self.template, self.preset, self.seed, self.pose_sampling = template, preset, seed, pose_sampling
+        self.bodies = AnnyBodies()
+        self.scanner_config = scanner_config or ScannerConfig(target_points=preset.target_points)
+        self.shapes = self.bodies.sample_shapes(preset.n_scans, seed)
+        mean = self.bodies.canonical(self.bodies.mean_adult())["verts"][0]
+        self.scan_faces = body_component(mean, self.bodies.faces)  # scan the body, not the eyeballs
+
+    def generate(self, indices: list[int]) -> list[SynthBody]:
+        from bliss_core.scanner import scan_mesh
+
+        shapes = self.shapes.subset(np.asarray(indices))
+        canon = self.bodies.canonical(shapes)
+        out = []
+        for k, i in enumerate(indices):
+            rng = np.random.default_rng([self.seed, i])
+            pose = sample_pose(list(self.template.bone_names), rng, self.pose_sampling)
+            transforms = _global_transforms(pose, canon["joints"][k], self.template.parents)
+            posed_anny = self.bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
+            shift = place_on_floor(posed_anny, rng, self.pose_sampling.placement_sd_m)
+            pose[-3:] += shift  # a root translation moves every bone alike
+            posed_anny = posed_anny + shift
+            t = time.perf_counter()
+            scan = scan_mesh(posed_anny, self.scan_faces, self.scanner_config, rng)
+            out.append(SynthBody(
+                scan_id=scan_id_of(i), split=split_of(i, self.preset.split_sizes()), points=scan.points,
+                canonical_verts=self.template.from_anny @ canon["verts"][k],
+                posed_verts=self.template.from_anny @ posed_anny, pose=pose,
+                phenotypes=shapes.phenotypes[k], local_changes=shapes.local_changes[k],
+                scan_seconds=time.perf_counter() - t))
+        return out
+
+
+def save_truth(path: Path, body: SynthBody) -> None:
+    """Ground truth of one scan, written atomically."""
+    import os
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".npz")
+    with os.fdopen(fd, "wb") as f:
+        np.savez(f, canonical_verts=body.canonical_verts.astype(np.float32),
+                 posed_verts=body.posed_verts.astype(np.float32), pose=body.pose.astype(np.float64),
+                 phenotypes=body.phenotypes, local_changes=body.local_changes, split=np.array(body.split))
+    os.replace(tmp, path)
+
+
+def load_truth(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}

@@ -60,6 +60,12 @@ class AnnyBodies:
     """Anny's full-body model with 254 local changes, posed through world bone poses."""
 
     def __init__(self):
+        try:  # anny imports warp, whose banner is noise on a CPU machine
+            import warp
+
+            warp.config.quiet = True
+        except ImportError:
+            pass
         import anny  # slow: only here
 
         self.model = anny.Anny(local_changes="default", skinning_method="lbs")

@@ -197,3 +197,62 @@ def save_truth(path: Path, body: SynthBody) -> None:
 def load_truth(path: Path) -> dict[str, np.ndarray]:
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
+
+
+def synthesize_collection(root: Path, template: Template, preset_name: str, seed: int, *, batch_size: int = 8,
+                          progress: bool = True, log=print) -> dict:
+    """Generate (or complete) a synthetic collection in workspace `root`; returns a summary.
+
+    Scans already recorded in the workspace's `scans` table are kept; the others are generated, their truth
+    written, their file ingested like any user scan (so the same validation, digests and table rows apply),
+    and the registered splits' manual registrations recorded.
+    """
+    from tqdm import tqdm
+
+    from bliss_core import tables
+    from bliss_core.scan_io import write_point_cloud_ply
+    from bliss_core.scanner import render_scans_png
+    from bliss_core.workspace import Workspace, ingest_files
+
+    sizes = preset(preset_name)
+    ws = Workspace.create(root)
+    done = set(tables.read_table(ws.table_path("scans"), tables.SCANS).query("status == 'ok'")["scan_id"])
+    todo = [i for i in range(sizes.n_scans) if scan_id_of(i) not in done]
+    log(f"synthetic collection {preset_name!r} (seed {seed}) in {ws.root}: {sizes.n_scans} scans "
+        f"({', '.join(f'{k} {v}' for k, v in sizes.split_sizes().items())}), {len(done)} already there")
+    t0 = time.perf_counter()
+    scan_seconds = []
+    if todo:
+        generator = SynthGenerator(template, sizes, seed)
+        staging = ws.root / ".synth-staging"
+        staging.mkdir(exist_ok=True)
+        bar = tqdm(total=len(todo), desc="scanning bodies", unit="scan", disable=not progress)
+        for start in range(0, len(todo), batch_size):
+            manual = []
+            for body in generator.generate(todo[start:start + batch_size]):
+                save_truth(ws.truth_dir / f"{body.scan_id}.npz", body)  # truth first: a crash re-makes the scan
+                ply = write_point_cloud_ply(staging / f"{body.scan_id}.ply", body.points)
+                [record] = ingest_files(ws, [ply], split=body.split)
+                if record["status"] != "ok" or record["scan_id"] != body.scan_id:
+                    raise RuntimeError(f"synthetic scan {body.scan_id} was not ingested cleanly: {record}")
+                if body.split.startswith("registered"):
+                    manual.append(dict(scan_id=body.scan_id, source="manual", round=0,
+                                       verts=tables.verts_to_list(body.canonical_verts),
+                                       pose=body.pose.astype(np.float32)))
+                scan_seconds.append(body.scan_seconds)
+                bar.update()
+            if manual:
+                tables.upsert_rows(ws.table_path("registrations"), tables.REGISTRATIONS, manual)
+        bar.close()
+        staging.rmdir()
+    picture = ws.reports_dir / "synth_scans.png"
+    if todo or not picture.exists():
+        from bliss_core.workspace import load_scan
+
+        ws.reports_dir.mkdir(exist_ok=True)
+        firsts = [scan_id_of(i) for i in range(min(4, sizes.n_scans))]
+        render_scans_png([(load_scan(ws, s).points, s) for s in firsts], picture)
+    return dict(workspace=str(ws.root), n_scans=sizes.n_scans, n_generated=len(todo),
+                seconds=time.perf_counter() - t0,
+                median_scan_seconds=float(np.median(scan_seconds)) if scan_seconds else None,
+                picture=str(picture))

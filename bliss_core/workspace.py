@@ -1,0 +1,383 @@
+"""The workspace folder contract and scan ingest.
+
+A workspace is one folder:
+
+    workspace.json   format marker and version
+    inbox/           new scan files waiting for ingest
+    scans/           accepted scan files, `<scan_id><ext>`
+    quarantine/      rejected files, `<scan_id><ext>` + `<scan_id><ext>.reason.txt`
+    truth/           ground truth (synthetic collections only)
+    tables/          Parquet tables (`<name>.parquet`, schemas in bliss_core.tables)
+    rounds/          models and artefacts per round
+    reports/         evaluation reports and figures
+
+Ingest never deletes a user file: each file ends up either in scans/ or in quarantine/ (or stays
+where it was, with move=False), and every file that entered the workspace has a row in the
+`scans` table. Files are keyed by content (sha256): the same bytes are never processed twice.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import re
+import shutil
+import unicodedata
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable
+
+from . import tables
+from .errors import ConfigError, ScanError, WorkspaceError
+from .scan_io import DEFAULT_MIN_POINTS, Scan, check_options, read_scan, sha256_file
+
+FORMAT_VERSION = 1
+MARKER = "workspace.json"
+MAX_NAME_LENGTH = 64
+CREATE_HINT = "run `bliss synth {root}` to generate a synthetic collection there, or `bliss init {root}` to create an empty one"
+_PARTIAL_SUFFIXES = (".part", ".partial", ".tmp", ".crdownload")
+_RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)), *(f"lpt{i}" for i in range(10))}
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Paths of one workspace folder (no I/O; use `create` or `open` to check or make it)."""
+
+    root: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def inbox_dir(self) -> Path:
+        return self.root / "inbox"
+
+    @property
+    def scans_dir(self) -> Path:
+        return self.root / "scans"
+
+    @property
+    def quarantine_dir(self) -> Path:
+        return self.root / "quarantine"
+
+    @property
+    def truth_dir(self) -> Path:
+        return self.root / "truth"
+
+    @property
+    def tables_dir(self) -> Path:
+        return self.root / "tables"
+
+    @property
+    def rounds_dir(self) -> Path:
+        return self.root / "rounds"
+
+    @property
+    def reports_dir(self) -> Path:
+        return self.root / "reports"
+
+    @property
+    def dirs(self) -> tuple[Path, ...]:
+        return (self.inbox_dir, self.scans_dir, self.quarantine_dir, self.truth_dir,
+                self.tables_dir, self.rounds_dir, self.reports_dir)
+
+    def table_path(self, name: str) -> Path:
+        """tables/<name>.parquet; `name` is a plain identifier such as 'scans'."""
+        if not re.fullmatch(r"[a-z][a-z0-9_]*", name or ""):
+            raise ConfigError(f"table name must be a lowercase identifier, got {name!r}")
+        return self.tables_dir / f"{name}.parquet"
+
+    @classmethod
+    def create(cls, root) -> "Workspace":
+        """Make (or complete) a workspace at `root`; idempotent. Returns it."""
+        ws = cls(root)
+        if ws.root.exists() and not ws.root.is_dir():
+            raise WorkspaceError(f"cannot create a workspace at {ws.root}: it is a file; choose a folder")
+        ws.root.mkdir(parents=True, exist_ok=True)
+        marker = ws.root / MARKER
+        if marker.exists():
+            _check_marker(marker)
+        else:
+            info = {"format": "bliss-workspace", "version": FORMAT_VERSION,
+                    "created_at": datetime.now(timezone.utc).isoformat()}
+            with tables.atomic_open(marker) as f:
+                f.write((json.dumps(info, indent=2) + "\n").encode())
+        for d in ws.dirs:
+            d.mkdir(exist_ok=True)
+        return ws
+
+    @classmethod
+    def open(cls, root) -> "Workspace":
+        """Open an existing workspace; raises WorkspaceError if `root` is not one."""
+        ws = cls(root)
+        marker = ws.root / MARKER
+        if not marker.is_file():
+            raise WorkspaceError(
+                f"{ws.root} is not a BLiSS workspace (no {MARKER}); " + CREATE_HINT.format(root=ws.root)
+            )
+        _check_marker(marker)
+        for d in ws.dirs:  # a copied workspace may have lost its empty folders
+            d.mkdir(exist_ok=True)
+        return ws
+
+
+def _check_marker(marker: Path) -> None:
+    try:
+        info = json.loads(marker.read_text())
+        version = int(info["version"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise WorkspaceError(f"workspace marker {marker} is unreadable ({exc}); restore it or recreate the workspace") from None
+    if info.get("format") != "bliss-workspace":
+        raise WorkspaceError(f"{marker} is not a BLiSS workspace marker; choose another folder")
+    if version > FORMAT_VERSION:
+        raise WorkspaceError(
+            f"workspace {marker.parent} has format version {version}, newer than this bliss "
+            f"({FORMAT_VERSION}); upgrade bliss"
+        )
+
+
+def sanitize_name(name: str, max_length: int = MAX_NAME_LENGTH) -> str:
+    """A safe scan id from any name: ascii letters, digits, '-' and '_' only, 1..max_length chars.
+
+    Accents are folded ('é' -> 'e'), every other run of characters becomes '_', leading and
+    trailing '_'/'-' are dropped; an empty result becomes 'scan'. A name longer than max_length
+    keeps its start plus 8 hex of its sha1, so long names stay distinct.
+    """
+    text = unicodedata.normalize("NFKD", str(name)).encode("ascii", "ignore").decode()
+    safe = re.sub(r"[^A-Za-z0-9_-]+", "_", text).strip("_-") or "scan"
+    if safe.lower() in _RESERVED:  # Windows device names
+        safe = f"scan_{safe}"
+    if len(safe) > max_length:
+        digest = hashlib.sha1(str(name).encode("utf-8", "surrogatepass")).hexdigest()[:8]
+        safe = f"{safe[: max_length - 9].rstrip('_-')}-{digest}"
+    return safe
+
+
+def inbox_files(ws: Workspace) -> list[Path]:
+    """Files waiting in the inbox, sorted; hidden files and partial uploads (.part, .tmp...) are
+    left alone, so uploaders should write under such a name and rename when done."""
+    if not ws.inbox_dir.is_dir():
+        return []
+    return sorted(
+        p for p in ws.inbox_dir.iterdir()
+        if p.is_file() and not p.name.startswith(".") and not p.name.lower().endswith(_PARTIAL_SUFFIXES)
+    )
+
+
+def ingest_files(
+    ws: Workspace,
+    paths: Iterable,
+    *,
+    split: str = "unregistered",
+    units: str | None = None,
+    up_axis: str | None = None,
+    move: bool = True,
+    now: datetime | None = None,
+    min_points: int = DEFAULT_MIN_POINTS,
+) -> list[dict]:
+    """Validate scan files and bring them into the workspace, one `scans` row per file.
+
+    Each file is hashed; content already in `scans` is a duplicate: with move=True it goes to
+    quarantine/ (reason "duplicate"), with move=False it is skipped. Otherwise it is read with
+    `read_scan(units, up_axis, min_points)`: valid files go to scans/, rejected ones to
+    quarantine/ with a `.reason.txt`. move=False copies and leaves the original in place.
+    Missing paths and files already inside scans/ or quarantine/ are skipped.
+
+    Returns one record per path: scan_id, status ("ok", "quarantined", "skipped"), reason,
+    message, path (stored file relative to the workspace root; '' when skipped), source, sha256.
+    """
+    if not split or not isinstance(split, str):
+        raise ConfigError(f"split must be a non-empty string, got {split!r}")
+    check_options(units, up_axis)  # before any file moves
+    now = _utc(now)
+    table = ws.table_path("scans")
+    records = []
+    with tables.file_lock(ws.root / "ingest"):  # one ingest at a time per workspace
+        scans = tables.read_table(table, tables.SCANS)
+        by_sha = {r["sha256"]: r for r in scans.to_dict("records")}
+        taken = _taken_ids(ws, scans["scan_id"])
+        for src in map(Path, paths):
+            skip = _skip_reason(ws, src)
+            if skip:
+                records.append(_record("", "skipped", skip[0], f"{src}: {skip[1]}", "", src, ""))
+                continue
+            sha = sha256_file(src)
+            row = dict(sha256=sha, n_points=0, units=units or "", up_axis=up_axis or "",
+                       split=split, ingested_at=now, source_name=src.name, reason="")
+            if sha in by_sha:
+                old = by_sha[sha]
+                message = (f"scan {src}: same content (sha256 {sha[:12]}) as scan {old['scan_id']!r} "
+                           f"({old['status']}, {old['path']}); not processed again")
+                if not move:
+                    records.append(_record(old["scan_id"], "skipped", "duplicate", message, old["path"], src, sha))
+                    continue
+                row.update(status="quarantined", reason="duplicate")
+            else:
+                try:
+                    scan = read_scan(src, units, up_axis, min_points=min_points)
+                    row.update(status="ok", n_points=scan.n_points, units=scan.units, up_axis=scan.up_axis)
+                    message = f"{scan.n_points} points, units {scan.units}, {scan.up_axis} up"
+                except ScanError as exc:
+                    row.update(status="quarantined", reason=exc.reason)
+                    message = str(exc)
+            scan_id = _unique_id(sanitize_name(src.stem), sha, taken)
+            folder = ws.scans_dir if row["status"] == "ok" else ws.quarantine_dir
+            dest = folder / f"{scan_id}{_safe_ext(src)}"
+            _transfer(src, dest, move)
+            if row["status"] != "ok":
+                _write_reason(dest, row["reason"], message, src, sha, now)
+            row.update(scan_id=scan_id, path=dest.relative_to(ws.root).as_posix())
+            tables.upsert_rows(table, tables.SCANS, [row])  # one row at a time: a crash loses nothing
+            by_sha[sha] = row
+            taken.add(scan_id.lower())
+            records.append(_record(scan_id, row["status"], row["reason"], message, row["path"], src, sha))
+    return records
+
+
+def load_scan(ws: Workspace, scan_id: str, *, min_points: int = 1) -> Scan:
+    """The stored scan `scan_id`, read with the units and up axis recorded at ingest."""
+    row = _scan_row(ws, scan_id)
+    if row["status"] != "ok":
+        raise ScanError(
+            f"scan {scan_id!r} is quarantined ({row['reason']}); see {ws.root / row['path']}.reason.txt",
+            reason=row["reason"], path=ws.root / row["path"],
+        )
+    path = ws.root / row["path"]
+    if not path.is_file():
+        raise WorkspaceError(f"scan file {path} of {scan_id!r} is missing; restore it or re-ingest the scan")
+    changed = WorkspaceError(f"scan file {path} changed since it was ingested (sha256 differs); "
+                             "restore it or re-ingest it")
+    try:
+        scan = read_scan(path, row["units"] or None, row["up_axis"] or None, min_points=min_points)
+    except ScanError:
+        if sha256_file(path) != row["sha256"]:
+            raise changed from None
+        raise
+    if scan.sha256 != row["sha256"]:
+        raise changed
+    return scan
+
+
+def reingest_quarantined(
+    ws: Workspace,
+    scan_id: str,
+    *,
+    units: str | None = None,
+    up_axis: str | None = None,
+    min_points: int = DEFAULT_MIN_POINTS,
+    now: datetime | None = None,
+) -> dict:
+    """Validate a quarantined scan again with other options (e.g. explicit units) and, if it now
+    passes, move it to scans/. Returns a record like `ingest_files`."""
+    check_options(units, up_axis)
+    table = ws.table_path("scans")
+    with tables.file_lock(ws.root / "ingest"):
+        row = _scan_row(ws, scan_id)
+        if row["status"] != "quarantined" or row["reason"] == "duplicate":
+            raise ConfigError(f"scan {scan_id!r} is {row['status']} ({row['reason'] or 'no reason'}); nothing to retry")
+        src = ws.root / row["path"]
+        now = _utc(now)
+        try:
+            scan = read_scan(src, units, up_axis, min_points=min_points)
+        except ScanError as exc:
+            _write_reason(src, exc.reason, str(exc), src, row["sha256"], now)
+            row.update(reason=exc.reason, units=units or "", up_axis=up_axis or "")
+            tables.upsert_rows(table, tables.SCANS, [row])
+            return _record(scan_id, "quarantined", exc.reason, str(exc), row["path"], src, row["sha256"])
+        dest = ws.scans_dir / src.name
+        _transfer(src, dest, move=True)
+        Path(f"{src}.reason.txt").unlink(missing_ok=True)  # our own note, not a user file
+        row.update(status="ok", reason="", n_points=scan.n_points, units=scan.units, up_axis=scan.up_axis,
+                   path=dest.relative_to(ws.root).as_posix(), ingested_at=now)
+        tables.upsert_rows(table, tables.SCANS, [row])
+        message = f"{scan.n_points} points, units {scan.units}, {scan.up_axis} up"
+        return _record(scan_id, "ok", "", message, row["path"], src, row["sha256"])
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def _utc(now: datetime | None) -> datetime:
+    if now is None:
+        return datetime.now(timezone.utc)
+    return now.replace(tzinfo=timezone.utc) if now.tzinfo is None else now.astimezone(timezone.utc)
+
+
+def _scan_row(ws: Workspace, scan_id: str) -> dict:
+    scans = tables.read_table(ws.table_path("scans"), tables.SCANS)
+    rows = scans[scans["scan_id"] == scan_id].to_dict("records")
+    if not rows:
+        raise WorkspaceError(f"no scan {scan_id!r} in workspace {ws.root}; ingest it first")
+    return rows[0]
+
+
+def _record(scan_id, status, reason, message, path, source, sha) -> dict:
+    return dict(scan_id=scan_id, status=status, reason=reason, message=message, path=path,
+                source=str(source), sha256=sha)
+
+
+def _skip_reason(ws: Workspace, src: Path) -> tuple[str, str] | None:
+    if not src.is_file():
+        return "missing", "not found or not a regular file; check the path"
+    resolved = src.resolve()
+    for folder in (ws.scans_dir, ws.quarantine_dir):
+        if resolved.is_relative_to(folder.resolve()):
+            return "inside_workspace", f"already stored in {folder.name}/ of the workspace; ingest files from elsewhere"
+    return None
+
+
+def _taken_ids(ws: Workspace, ids: Iterable[str]) -> set[str]:
+    # ids compared in lower case (case-insensitive filesystems); ids are dot-free, so a stored
+    # file's id is its name up to the first dot
+    taken = {i.lower() for i in ids}
+    for folder in (ws.scans_dir, ws.quarantine_dir):
+        if folder.is_dir():
+            taken.update(p.name.split(".", 1)[0].lower() for p in folder.iterdir())
+    return taken
+
+
+def _unique_id(base: str, sha: str, taken: set[str]) -> str:
+    if base.lower() not in taken:
+        return base
+    candidate = f"{base}-{sha[:8]}"
+    n = 2
+    while candidate.lower() in taken:
+        candidate = f"{base}-{sha[:8]}-{n}"
+        n += 1
+    return candidate
+
+
+def _safe_ext(src: Path) -> str:
+    ext = src.suffix.lower()
+    return ext if re.fullmatch(r"\.[a-z0-9]{1,10}", ext) else ""
+
+
+def _transfer(src: Path, dest: Path, move: bool) -> None:
+    """Move (or copy) src to dest atomically; never overwrites."""
+    if dest.exists():
+        raise WorkspaceError(f"refusing to overwrite {dest} with {src}; the workspace is inconsistent, check it")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if move:
+        try:
+            os.replace(src, dest)
+            tables.fsync_dir(dest.parent)
+            return
+        except OSError as exc:
+            if exc.errno != errno.EXDEV:  # across filesystems: copy, then unlink the source
+                raise
+    with open(src, "rb") as fin, tables.atomic_open(dest) as fout:
+        shutil.copyfileobj(fin, fout, 1 << 20)
+    stat = src.stat()
+    os.utime(dest, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    if move:
+        src.unlink()
+
+
+def _write_reason(dest: Path, reason: str, message: str, src: Path, sha: str, now: datetime) -> None:
+    text = (f"reason: {reason}\nmessage: {message}\nsource: {src}\nsha256: {sha}\n"
+            f"quarantined_at: {now.isoformat()}\n")
+    with tables.atomic_open(Path(f"{dest}.reason.txt")) as f:
+        f.write(text.encode("utf-8", "replace"))

@@ -231,6 +231,9 @@ def synthesize_collection(root: Path, template: Template, preset_name: str, seed
             manual = []
             for body in generator.generate(todo[start:start + batch_size]):
                 save_truth(ws.truth_dir / f"{body.scan_id}.npz", body)  # truth first: a crash re-makes the scan
+                leftover = ws.scans_dir / f"{body.scan_id}.ply"  # stored by an interrupted run, never recorded
+                if leftover.exists():
+                    leftover.unlink()
                 ply = write_point_cloud_ply(staging / f"{body.scan_id}.ply", body.points)
                 [record] = ingest_files(ws, [ply], split=body.split)
                 if record["status"] != "ok" or record["scan_id"] != body.scan_id:

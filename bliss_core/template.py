@@ -111,6 +111,7 @@ def load_template(path: Path) -> Template:
                 raise TemplateError(f"template {path} has format {int(z['format_version'])}, this code reads "
                                     f"{FORMAT_VERSION}; rebuild it with `bliss template build`")
             weights = z["weights"].astype(np.float64)
+            weights /= weights.sum(1, keepdims=True)  # stored as float32: restore an exact partition of unity
             t = Template(
                 name=str(z["name"]), verts=z["verts"], faces=z["faces"].astype(np.int64), weights=weights,
                 joint_regressor=_csr_from(z, "joint_regressor"), bone_names=tuple(str(b) for b in z["bone_names"]),

@@ -88,7 +88,8 @@ def cmd_ingest(args) -> int:
     records = ingest_files(ws, files, split=args.split, units=args.units, up_axis=args.up_axis,
                            move=not args.copy)
     for r in records:
-        print(f"{r['status']:12s} {r['scan_id'] or '-':24s} {r['message']}")
+        reason = f"[{r['reason']}] " if r["reason"] else ""
+        print(f"{r['status']:12s} {r['scan_id'] or '-':24s} {reason}{r['message']}")
     return 0 if all(r["status"] != "quarantined" for r in records) else 3
 
 
@@ -123,7 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--force", action="store_true", help="rebuild even if the cached template is current")
     b.set_defaults(func=cmd_template_build)
     e = tsub.add_parser("export", help="write the template mesh (PLY, vertex order kept) and its arrays, "
-                                       "including the from_anny map, for outside tools")
+                                       "including the from_anny map, for outside tools",
+                        description="Write OUT/anny-7k.ply (canonical mesh, template vertex order) and OUT/anny-7k.npz "
+                                    "(verts, faces, weights, skeleton, A-pose, joint regressor, and from_anny: the "
+                                    "sparse V x 13718 map that puts any Anny mesh into template topology).")
     e.add_argument("out", help="output folder")
     e.set_defaults(func=cmd_template_export)
 

@@ -1,0 +1,164 @@
+"""bliss_core.metrics against naive twins, hand-computed cases, and input errors."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from bliss_core.errors import ConfigError
+from bliss_core.metrics import (
+    per_vertex_error_cm,
+    per_vertex_surface_error_cm,
+    per_vertex_surface_error_cm_naive,
+    v2p_cm,
+    v2p_cm_naive,
+    v2v_area_weighted_cm,
+    v2v_area_weighted_cm_naive,
+    v2v_cm,
+    v2v_cm_naive,
+    vertex_areas,
+)
+
+# open3d computes point-to-surface distances in float32: ~1e-7 m (1e-5 cm) absolute on body-sized meshes
+V2P_ATOL_CM = 1e-5
+
+
+def body_mesh(subdivisions: int, seed: int = 0):
+    """A body-sized ellipsoid mesh (metres) with a slightly irregular surface: (verts (V, 3), faces (F, 3))."""
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    rng = np.random.default_rng(seed)
+    v = np.asarray(sphere.vertices) * (1 + 0.05 * rng.standard_normal((len(sphere.vertices), 1)))
+    return v * np.array([0.2, 0.15, 0.9]) + np.array([0.1, -0.2, 0.9]), np.asarray(sphere.faces, dtype=np.int64)
+
+
+def perturbed(verts, scale_m: float, seed: int = 1):
+    return verts + np.random.default_rng(seed).normal(scale=scale_m, size=verts.shape)
+
+
+# ---- v2v ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("subdivisions", [0, 1, 2])
+def test_v2v_matches_naive(subdivisions):
+    truth, faces = body_mesh(subdivisions, seed=subdivisions)
+    pred = perturbed(truth, 0.01, seed=subdivisions)
+    assert v2v_cm(pred, truth) == pytest.approx(v2v_cm_naive(pred, truth), rel=1e-12)
+    assert v2v_area_weighted_cm(pred, truth, faces) == pytest.approx(
+        v2v_area_weighted_cm_naive(pred, truth, faces), rel=1e-9)
+    per_vertex = per_vertex_error_cm(pred, truth)
+    assert per_vertex.shape == (len(truth),)
+    assert per_vertex.mean() == pytest.approx(v2v_cm(pred, truth), rel=1e-12)
+
+
+def test_v2v_known_values_in_cm():
+    truth, faces = body_mesh(1)
+    shifted = truth + np.array([0.03, 0.04, 0.0])  # 5 cm everywhere
+    assert v2v_cm(shifted, truth) == pytest.approx(5.0, rel=1e-12)
+    assert v2v_area_weighted_cm(shifted, truth, faces) == pytest.approx(5.0, rel=1e-12)
+    np.testing.assert_allclose(per_vertex_error_cm(shifted, truth), 5.0, rtol=1e-12)
+    assert v2v_cm(truth, truth) == 0.0
+
+
+def test_area_weighting_follows_the_truth_mesh():
+    truth, faces = body_mesh(2, seed=4)
+    areas = vertex_areas(truth, faces)
+    mesh = trimesh.Trimesh(truth, faces, process=False)
+    assert areas.sum() == pytest.approx(mesh.area, rel=1e-12)
+    # error only on the vertex with the largest area vs. only on the one with the smallest
+    big, small = int(areas.argmax()), int(areas.argmin())
+    pred_big, pred_small = truth.copy(), truth.copy()
+    pred_big[big] += [0.01, 0.0, 0.0]
+    pred_small[small] += [0.01, 0.0, 0.0]
+    assert v2v_cm(pred_big, truth) == pytest.approx(v2v_cm(pred_small, truth), rel=1e-12)
+    assert v2v_area_weighted_cm(pred_big, truth, faces) > v2v_area_weighted_cm(pred_small, truth, faces)
+    assert v2v_area_weighted_cm(pred_big, truth, faces) == pytest.approx(areas[big] / areas.sum(), rel=1e-9)
+
+
+# ---- v2p ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("subdivisions,n_pred,scale", [(0, 5, 0.05), (1, 200, 0.01), (2, 300, 0.003)])
+def test_v2p_matches_naive(subdivisions, n_pred, scale):
+    truth, faces = body_mesh(subdivisions, seed=10 + subdivisions)
+    rng = np.random.default_rng(subdivisions)
+    pred = perturbed(truth[rng.integers(0, len(truth), n_pred)], scale, seed=n_pred)
+    got = per_vertex_surface_error_cm(pred, truth, faces)
+    want = per_vertex_surface_error_cm_naive(pred, truth, faces)
+    assert got.shape == (n_pred,)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=V2P_ATOL_CM)
+    assert v2p_cm(pred, truth, faces) == pytest.approx(v2p_cm_naive(pred, truth, faces), rel=1e-5, abs=V2P_ATOL_CM)
+
+
+def test_v2p_is_zero_on_the_surface_and_at_most_v2v():
+    truth, faces = body_mesh(2, seed=3)
+    # points inside faces (barycentric mixtures) lie on the surface
+    rng = np.random.default_rng(0)
+    w = rng.dirichlet(np.ones(3), size=len(faces))
+    on_surface = np.einsum("fk,fkc->fc", w, truth[faces])  # (F, 3)
+    assert v2p_cm(on_surface, truth, faces) < V2P_ATOL_CM
+    assert v2p_cm(truth, truth, faces) < V2P_ATOL_CM
+    pred = perturbed(truth, 0.01)
+    assert v2p_cm(pred, truth, faces) <= v2v_cm(pred, truth) + V2P_ATOL_CM
+    assert v2p_cm(pred, truth, faces) > 0.1  # 1 cm noise: well above zero
+
+
+def test_naive_point_triangle_distance_hand_cases():
+    tri_v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    tri_f = np.array([[0, 1, 2]])
+    pts = np.array([
+        [0.2, 0.2, 0.3],   # above the interior: plane distance 0.3
+        [-0.3, -0.4, 0.0],  # beyond vertex 0: 0.5
+        [0.5, -0.2, 0.0],  # beyond edge 0-1: 0.2
+        [1.0, 1.0, 0.0],   # beyond the hypotenuse: sqrt(2)/2
+        [2.0, 0.0, 1.0],   # beyond vertex 1, off plane: sqrt(2)
+    ])
+    want_m = np.array([0.3, 0.5, 0.2, np.sqrt(2) / 2, np.sqrt(2)])
+    np.testing.assert_allclose(per_vertex_surface_error_cm_naive(pts, tri_v, tri_f), want_m * 100, rtol=1e-12)
+    np.testing.assert_allclose(per_vertex_surface_error_cm(pts, tri_v, tri_f), want_m * 100, rtol=1e-6,
+                               atol=V2P_ATOL_CM)
+
+
+def test_naive_handles_degenerate_faces():
+    v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])  # collinear: a zero-area face
+    d = per_vertex_surface_error_cm_naive(np.array([[1.0, 1.0, 0.0]]), v, np.array([[0, 1, 2]]))
+    assert d == pytest.approx([100.0], rel=1e-12)
+
+
+# ---- errors ---------------------------------------------------------------------------------------------
+
+
+def test_shape_mismatch_is_rejected():
+    truth, faces = body_mesh(1)
+    with pytest.raises(ConfigError, match="same shape"):
+        v2v_cm(truth[:-1], truth)
+    with pytest.raises(ConfigError, match="same shape"):
+        v2v_area_weighted_cm(truth, truth[:-1], faces)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((0, 3)), np.full((4, 3), np.nan), np.zeros((4, 2))])
+def test_bad_vertices_are_rejected(bad):
+    truth, faces = body_mesh(0)
+    with pytest.raises(ConfigError):
+        v2v_cm(bad, bad)
+    with pytest.raises(ConfigError):
+        v2p_cm(bad, truth, faces)
+
+
+@pytest.mark.parametrize("faces,match", [
+    (np.array([[0, 1, 99]]), "index vertices"),
+    (np.array([[0, -1, 2]]), "index vertices"),
+    (np.array([[0, 1]]), r"shape \(F, 3\)"),
+    (np.zeros((0, 3), dtype=int), r"shape \(F, 3\)"),
+    (np.array([[0.0, 1.5, 2.0]]), "integer"),
+])
+def test_bad_faces_are_rejected(faces, match):
+    truth, _ = body_mesh(0)
+    with pytest.raises(ConfigError, match=match):
+        v2p_cm(truth, truth, faces)
+    with pytest.raises(ConfigError, match=match):
+        v2v_area_weighted_cm(truth, truth, faces)
+
+
+def test_zero_area_truth_is_rejected_for_area_weighting():
+    v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    with pytest.raises(ConfigError, match="zero surface area"):
+        v2v_area_weighted_cm(v, v, np.array([[0, 1, 2]]))

@@ -31,3 +31,7 @@ class TemplateError(BlissError, ValueError):
 
 class WorkspaceError(BlissError, ValueError):
     """A workspace folder is missing, malformed, or locked by another run."""
+
+
+class MeshError(BlissError, ValueError):
+    """A mesh cannot be used for the operation asked (several components, degenerate or duplicate faces...)."""

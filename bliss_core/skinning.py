@@ -93,3 +93,30 @@ def pose_verts(verts, pose, weights, joint_regressor, parents) -> np.ndarray:
     transforms = forward_kinematics(axis_angle_to_matrix(aa), t(joints), parents, transl)
     out = lbs(t(verts), t(weights), transforms).numpy()
     return out[0] if single else out
+
+
+def global_transforms(canonical_verts, pose, joint_regressor, parents) -> np.ndarray:
+    """Bone transforms A (J, 4, 4) of a pose vector, joints regressed from canonical vertices (V, 3)."""
+    joints = np.asarray(joint_regressor @ np.asarray(canonical_verts))
+    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))  # noqa: E731
+    aa, transl = unpack_pose(t(pose)[None], len(parents))
+    return forward_kinematics(axis_angle_to_matrix(aa), t(joints)[None], parents, transl)[0].numpy()
+
+
+def unpose_points(points, canonical_verts, pose, weights, joint_regressor, parents) -> np.ndarray:
+    """Inverse skinning: scan points (P, 3) posed by `pose` back into the canonical frame.
+
+    Each point takes the skinning weights of its nearest posed vertex; with T = sum_j W[v, j] A_j that
+    vertex's blended transform, the canonical point is T^-1 p. Exact for points on the posed surface at a
+    vertex; a good approximation elsewhere (weights vary slowly).
+    """
+    from pykdtree.kdtree import KDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    transforms = global_transforms(canonical_verts, pose, joint_regressor, parents)
+    # blended[v] = sum_j W[v, j] A_j (top 3x4 block)
+    blended = np.einsum("vj,jk->vk", weights, transforms[:, :3, :].reshape(len(parents), 12)).reshape(-1, 3, 4)
+    posed = (blended[..., :3] @ np.asarray(canonical_verts)[..., None])[..., 0] + blended[..., 3]
+    _, nearest = KDTree(posed).query(points, k=1)
+    t = blended[nearest]
+    return np.linalg.solve(t[..., :3], (points - t[..., 3])[..., None])[..., 0]

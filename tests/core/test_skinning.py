@@ -71,3 +71,20 @@ def test_batched_and_single_posing_agree(template):
     for k in range(3):
         single = skinning.pose_verts(verts[k], poses[k], template.weights, template.joint_regressor, template.parents)
         np.testing.assert_allclose(batched[k], single, rtol=0, atol=1e-12)
+
+
+def test_pose_then_unpose_returns_the_input(template):
+    rng = np.random.default_rng(2)
+    from bliss_core.synth import sample_pose
+
+    pose = sample_pose(list(template.bone_names), rng)
+    pose[-3:] = [0.3, 0.1, 0.9]
+    posed = skinning.pose_verts(template.verts, pose, template.weights, template.joint_regressor, template.parents)
+    back = skinning.unpose_points(posed, template.verts, pose, template.weights, template.joint_regressor,
+                                  template.parents)
+    np.testing.assert_allclose(back, template.verts, rtol=0, atol=1e-9)
+    # points slightly off the surface come back close to where they started
+    offset = rng.normal(0, 0.002, posed.shape)
+    near = skinning.unpose_points(posed + offset, template.verts, pose, template.weights,
+                                  template.joint_regressor, template.parents)
+    assert np.median(np.linalg.norm(near - template.verts, axis=1)) < 0.004

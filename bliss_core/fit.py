@@ -1,0 +1,503 @@
+"""Projection g(S): fit pose and shape coefficients of the PCA body model to a raw scan.
+
+The model: X0(beta) = mean + sum_k beta_k sigma_k c_k (whitened betas), posed by LBS with the template's
+skeleton. Only the bones that matter for an A-posed scan are optimized (`FIT_BONES`); every other bone keeps
+a zero local rotation, so it moves rigidly with its nearest optimized ancestor, and its skinning weight is
+summed into that ancestor's group: skinning becomes a (V x G) weight matrix over G = 20 groups.
+
+Energy, minimized by Levenberg-Marquardt with an analytic Jacobian and correspondences recomputed every
+iteration (coarse-to-fine scan subsets):
+  - model -> scan: point-to-plane residuals n_v . (v - s_nn(v)) for model vertices within a trust radius of
+    the scan (annealed); vertices the scanner could not see (holes) carry no penalty;
+  - scan -> model: point-to-plane residuals n_v(s) . (v(s) - s) for scan points, robust (Geman-McClure), which
+    tolerates outliers;
+  - priors: local rotations near the A-pose, the root upright, whitened betas near zero.
+Parameter updates of a bone are rotations delta (axis-angle, world axes) about its current posed joint,
+applied to its whole subtree: d v / d delta_b = -[u_b]_x with u_b = sum_{g in subtree(b)} w_g(v) (A_g v - p_b).
+
+The facing direction is unknown: the scan's horizontal principal axis gives the left-right axis up to a
+half turn; both candidates are tried briefly and the better one is continued.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pykdtree.kdtree import KDTree
+from scipy.spatial.transform import Rotation
+
+from bliss_core.errors import ConfigError, ScanError, TemplateError
+from bliss_core.shape_space import ShapeSpace
+from bliss_core.template import Template
+
+FIT_BONES = (
+    "root", "spine05", "spine03", "spine01", "neck01", "head", "clavicle.L", "clavicle.R",
+    "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R", "wrist.L", "wrist.R",
+    "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R",
+)
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of the projection g(S). Lengths in metres, angles in degrees."""
+
+    coarse_points: int = 3000  # scan points used in the first iterations (and the facing search)
+    fine_points: int = 10000  # scan points used afterwards
+    coarse_iterations: int = 8  # run once per facing candidate
+    fine_iterations: int = 8
+    trust_radius: tuple[float, float] = (0.15, 0.02)  # model->scan inclusion radius, annealed start -> end
+    robust_scale: float = 0.5  # Geman-McClure scale of the scan->model residuals, relative to the trust radius
+    residual_scale: float = 0.005  # residuals are measured in units of this (typical scan noise)
+    pose_prior_deg: float = 12.0  # spread of each limb bone's rotation around the A-pose
+    trunk_prior_deg: float = 5.0  # spread for spine, neck, head and clavicles, which vary little
+    pose_prior_weight: float = 0.5
+    fine_prior_scale: float = 0.1  # priors are scaled by this in the fine stage (they guide, then let go)
+    rigid_iterations: int = 2  # first iterations move only the body as a whole (translation, root, betas)
+    max_rotation_step: float = 0.25  # radians: a larger step is scaled down (a trust region on rotations)
+    upright_prior_weight: float = 1.0
+    shape_prior_weight: float = 0.02  # on whitened betas (units of each component's std)
+    damping: float = 1e-3  # initial Levenberg-Marquardt damping, relative to the diagonal
+    tolerance: float = 0.05  # relative energy change in the last iteration that counts as converged
+    max_fit_chamfer_mm: float = 25.0  # a fit whose Chamfer exceeds this is flagged as not converged
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("coarse_points", "fine_points", "coarse_iterations", "fine_iterations"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"fit config: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("robust_scale", "residual_scale", "pose_prior_deg", "max_fit_chamfer_mm"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"fit config: {name} must be > 0, got {getattr(self, name)}")
+        if not (self.trust_radius[0] >= self.trust_radius[1] > 0):
+            raise ConfigError(f"fit config: trust_radius must be (start >= end > 0), got {self.trust_radius}")
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Outcome of one projection. Arrays in metres; `pose` is the template's full pose vector (J*3 + 3)."""
+
+    betas: np.ndarray  # (K,) whitened
+    pose: np.ndarray  # (J*3 + 3,)
+    translation: np.ndarray  # (3,) root translation (also the last 3 entries of `pose`)
+    x0: np.ndarray  # (V, 3) canonical PCA fit
+    posed: np.ndarray  # (V, 3) posed model, in the scan's frame
+    fit_chamfer_mm: float  # two-sided mean Chamfer of `posed` against the whole scan
+    iterations: int
+    converged: bool
+    seconds: float
+    yaw_deg: float
+    message: str = ""
+
+
+@dataclass
+class FitModel:
+    """Everything about (template, shape space) that the fit needs, precomputed once per round."""
+
+    template: Template
+    space: ShapeSpace
+    config: FitConfig = field(default_factory=FitConfig)
+
+    def __post_init__(self):
+        t, s = self.template, self.space
+        if s.mean.shape != (t.n_verts, 3):
+            raise TemplateError(f"shape space has {s.mean.shape[0]} vertices, template {t.name!r} has {t.n_verts}: "
+                                "they must share the template's topology")
+        names = list(t.bone_names)
+        self.bones = np.array([names.index(b) for b in FIT_BONES])
+        # group of each of the J bones: its nearest optimized ancestor (or itself)
+        is_fit = {int(b): g for g, b in enumerate(self.bones)}
+        group = np.empty(t.n_joints, dtype=np.int64)
+        for j in range(t.n_joints):
+            a = j
+            while a not in is_fit:
+                a = int(t.parents[a])
+            group[j] = is_fit[a]
+        self.parent = np.array([-1] + [int(group[t.parents[b]]) for b in self.bones[1:]])
+        n_groups = len(self.bones)
+        self.weights = np.zeros((t.n_verts, n_groups))
+        for j in range(t.n_joints):
+            self.weights[:, group[j]] += t.weights[:, j]
+        # in_subtree[b, g]: group g moves with bone b
+        self.in_subtree = np.eye(n_groups, dtype=bool)
+        for g in range(n_groups):
+            a = self.parent[g]
+            while a >= 0:
+                self.in_subtree[a, g] = True
+                a = self.parent[a]
+        # shape: X0 = mean + basis @ betas, joints likewise (the regressor is linear)
+        k = s.n_components
+        self.basis = (s.components * s.stddev[:, None]).T.reshape(t.n_verts, 3, k)  # (V, 3, K)
+        regressor = t.joint_regressor[self.bones]
+        self.joint_mean = np.asarray(regressor @ s.mean)  # (G, 3)
+        self.joint_basis = np.stack([regressor @ self.basis[:, :, i] for i in range(k)], axis=-1)  # (G, 3, K)
+        a_pose = t.a_pose[: t.n_joints * 3].reshape(t.n_joints, 3)[self.bones]
+        self.a_pose_rot = Rotation.from_rotvec(a_pose).as_matrix()  # (G, 3, 3)
+        self.a_pose_aa = a_pose
+        self.is_trunk = np.array([b.startswith(("spine", "neck", "head", "clavicle")) for b in FIT_BONES])
+        self.faces = t.faces
+        self.vertex_faces = incidence(t.faces, t.n_verts)
+
+
+# ---- model evaluation ---------------------------------------------------------------------------------
+
+
+def _skew(u: np.ndarray) -> np.ndarray:
+    out = np.zeros(u.shape + (3,))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -u[..., 2], u[..., 1], -u[..., 0]
+    return out - np.swapaxes(out, -1, -2)
+
+
+def _chain(m: FitModel, rot: np.ndarray, joints: np.ndarray, transl: np.ndarray):
+    """Global rotations (G,3,3) and translations (G,3) of the optimized bones (see `skinning`)."""
+    glob_r = np.empty_like(rot)
+    glob_t = np.empty((len(rot), 3))
+    for g in range(len(rot)):
+        local_t = joints[g] - rot[g] @ joints[g]
+        p = m.parent[g]
+        if p < 0:
+            glob_r[g], glob_t[g] = rot[g], local_t + transl
+        else:
+            glob_r[g] = glob_r[p] @ rot[g]
+            glob_t[g] = glob_r[p] @ local_t + glob_t[p]
+    return glob_r, glob_t
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray, vertex_faces=None) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3); `vertex_faces` (V x F incidence, sparse) speeds it up."""
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    if vertex_faces is None:
+        vertex_faces = incidence(faces, len(verts))
+    n = vertex_faces @ fn
+    return n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
+
+
+def incidence(faces: np.ndarray, n_verts: int):
+    """Sparse (V, F) matrix with a 1 where vertex v is a corner of face f."""
+    import scipy.sparse as sp
+
+    cols = np.repeat(np.arange(len(faces)), 3)
+    return sp.csr_matrix((np.ones(faces.size), (faces.ravel(), cols)), shape=(n_verts, len(faces)))
+
+
+@dataclass
+class _State:
+    rot: np.ndarray  # (G, 3, 3) local rotations of the optimized bones
+    transl: np.ndarray  # (3,)
+    betas: np.ndarray  # (K,)
+
+    def copy(self) -> "_State":
+        return _State(self.rot.copy(), self.transl.copy(), self.betas.copy())
+
+
+@dataclass
+class _Posed:
+    verts: np.ndarray  # (V, 3)
+    per_group: np.ndarray  # (V, G, 3) A_g v
+    glob_r: np.ndarray
+    glob_t: np.ndarray
+    joints_posed: np.ndarray  # (G, 3)
+    joints: np.ndarray  # (G, 3) canonical
+    normals: np.ndarray
+
+
+def _evaluate(m: FitModel, s: _State) -> _Posed:
+    x0 = m.space.mean + m.basis @ s.betas
+    joints = m.joint_mean + m.joint_basis @ s.betas
+    glob_r, glob_t = _chain(m, s.rot, joints, s.transl)
+    # per_group[v, g] = R_g x0_v + t_g
+    per_group = np.einsum("gij,vj->vgi", glob_r, x0) + glob_t[None]
+    verts = np.einsum("vg,vgi->vi", m.weights, per_group)
+    joints_posed = np.einsum("gij,gj->gi", glob_r, joints) + glob_t
+    return _Posed(verts, per_group, glob_r, glob_t, joints_posed, joints,
+                  vertex_normals(verts, m.faces, m.vertex_faces))
+
+
+# ---- residuals and their Jacobian -------------------------------------------------------------------------
+
+
+def _geman_mcclure_weights(r: np.ndarray, c: float) -> np.ndarray:
+    return (c * c / (r * r + c * c)) ** 2
+
+
+def _vertex_rows(m: FitModel, posed: _Posed) -> np.ndarray:
+    """(V, n_params): d(n_v . v)/d(params) for every model vertex v with its posed normal n_v.
+
+    Every residual of the fit is n_v . (v - s) for some vertex v, so its Jacobian row is the row of v.
+    Parameter order: translation (3), one rotation increment per optimized bone (G*3), betas (K).
+    """
+    w, pg, normals = m.weights, posed.per_group, posed.normals
+    # u[v, b] = sum_{g in subtree(b)} w[v, g] (A_g v - p_b)
+    n_verts, n_groups = w.shape
+    wp = (w[:, :, None] * pg).transpose(1, 0, 2).reshape(n_groups, -1)  # (G, V*3)
+    u = (m.in_subtree @ wp).reshape(n_groups, n_verts, 3).transpose(1, 0, 2)
+    u -= (w @ m.in_subtree.T)[..., None] * posed.joints_posed[None]
+    rot_rows = np.cross(u, normals[:, None, :]).reshape(len(w), -1)  # n.(delta x u) = delta.(u x n)
+    # shape: d v / d beta = sum_g w_g (R_g basis_v + d t_g / d beta)
+    blended_r = (w @ posed.glob_r.reshape(len(m.bones), 9)).reshape(-1, 3, 3)
+    rn = np.einsum("vji,vj->vi", blended_r, normals)  # n^T R_blend
+    shape_rows = np.einsum("vi,vik->vk", rn, m.basis)
+    dt = (w @ _translation_shape_derivative(m, posed).reshape(n_groups, -1)).reshape(n_verts, 3, -1)
+    shape_rows += np.einsum("vi,vik->vk", normals, dt)
+    return np.concatenate([normals, rot_rows, shape_rows], axis=1)
+
+
+def _translation_shape_derivative(m: FitModel, posed: _Posed) -> np.ndarray:
+    """d t_g / d beta (G, 3, K): t_g = t + sum_{c on the path to g} (R_parent(c) - R_c) j_c, joints linear in beta."""
+    n_groups = len(m.bones)
+    eye = np.eye(3)
+    contrib = np.empty((n_groups, 3, m.joint_basis.shape[-1]))
+    for c in range(n_groups):
+        parent_r = eye if m.parent[c] < 0 else posed.glob_r[m.parent[c]]
+        contrib[c] = (parent_r - posed.glob_r[c]) @ m.joint_basis[c]
+    # sum over ancestors-or-self of g
+    return np.einsum("cg,cik->gik", m.in_subtree.astype(float), contrib)
+
+
+def _rotation_log(r: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(r).as_rotvec()
+
+
+def _prior_terms(m: FitModel, s: _State, posed: _Posed, cfg: FitConfig):
+    """Prior residuals (R,) and their Jacobian rows (R, n_params)."""
+    n_groups, k = len(m.bones), len(s.betas)
+    n_params = 3 + 3 * n_groups + k
+    rows, res = [], []
+    # pose prior on bones other than the root: residual = log(R_b) - aa_A (approximate derivative G_parent^T)
+    wp = np.sqrt(cfg.pose_prior_weight) / np.where(m.is_trunk[1:], np.radians(cfg.trunk_prior_deg),
+                                                   np.radians(cfg.pose_prior_deg))
+    aa = _rotation_log(s.rot[1:])
+    res.append((wp[:, None] * (aa - m.a_pose_aa[1:])).ravel())
+    jac = np.zeros((3 * (n_groups - 1), n_params))
+    for b in range(1, n_groups):
+        jac[3 * (b - 1):3 * b, 3 + 3 * b:6 + 3 * b] = wp[b - 1] * posed.glob_r[m.parent[b]].T
+    rows.append(jac)
+    # the root stays upright: horizontal components of its rotated up axis
+    wu = np.sqrt(cfg.upright_prior_weight) * 10.0
+    up = posed.glob_r[0][:, 2]
+    res.append(wu * up[:2])
+    jac = np.zeros((2, n_params))
+    jac[:, 3:6] = wu * (-_skew(up))[:2]  # d(R(delta) up) = delta x up = -[up]_x delta
+    rows.append(jac)
+    # betas
+    ws = np.sqrt(cfg.shape_prior_weight)
+    res.append(ws * s.betas)
+    jac = np.zeros((k, n_params))
+    jac[:, 3 + 3 * n_groups:] = ws * np.eye(k)
+    rows.append(jac)
+    return np.concatenate(res), np.concatenate(rows)
+
+
+@dataclass
+class _Linearization:
+    energy: float
+    hessian: np.ndarray
+    gradient: np.ndarray
+
+
+@dataclass
+class _Match:
+    """Nearest neighbours both ways between the posed model and a set of scan points (radius-independent)."""
+
+    model_dist: np.ndarray  # (V,) distance of each model vertex to its nearest scan point
+    model_target: np.ndarray  # (V, 3) that scan point
+    scan_dist: np.ndarray  # (P,) distance of each scan point to its nearest model vertex
+    scan_nn: np.ndarray  # (P,)
+
+
+@dataclass
+class _Stage:
+    """Scan points of one stage: `points` for the scan -> model terms, `target` (indexed by `tree`) for the
+    model -> scan terms (the whole scan in the fine stage, where those terms must be exact)."""
+
+    points: np.ndarray
+    target: np.ndarray
+    tree: KDTree
+
+    @classmethod
+    def of(cls, points: np.ndarray, target: np.ndarray | None = None, tree: KDTree | None = None) -> "_Stage":
+        target = points if target is None else target
+        return cls(points, target, tree if tree is not None else KDTree(target))
+
+
+def _match(posed: _Posed, stage: _Stage) -> _Match:
+    d, nn = stage.tree.query(posed.verts, k=1)
+    d_s, nn_s = KDTree(posed.verts).query(stage.points, k=1)
+    return _Match(d, stage.target[nn], d_s, nn_s)
+
+
+def _linearize(m: FitModel, s: _State, posed: _Posed, match: _Match, scan: np.ndarray, radius: float,
+               cfg: FitConfig, need_jacobian: bool = True) -> _Linearization:
+    """Energy (and Gauss-Newton normal equations) at a state, for scan points `scan` (this stage's subset)."""
+    scale = cfg.residual_scale
+    n_verts = len(posed.verts)
+    # model -> scan: vertices within the trust radius
+    near = np.flatnonzero(match.model_dist < radius)
+    r_m = np.einsum("ni,ni->n", posed.normals[near], posed.verts[near] - match.model_target[near]) / scale
+    w_m = np.full(len(near), 1.0 / max(len(near), 1))
+    # scan -> model: robust
+    nn_s = match.scan_nn
+    r_s = np.einsum("ni,ni->n", posed.normals[nn_s], posed.verts[nn_s] - scan) / scale
+    w_s = _geman_mcclure_weights(match.scan_dist, cfg.robust_scale * radius) / len(scan)
+    r_p, j_p = _prior_terms(m, s, posed, cfg)
+    energy = float(w_m @ r_m ** 2 + w_s @ r_s ** 2 + r_p @ r_p)
+    if not need_jacobian:
+        return _Linearization(energy, None, None)
+    # every residual's row is its vertex's row: aggregate weights and weighted residuals per vertex
+    weight = np.bincount(near, w_m, n_verts) + np.bincount(nn_s, w_s, n_verts)
+    weighted_r = np.bincount(near, w_m * r_m, n_verts) + np.bincount(nn_s, w_s * r_s, n_verts)
+    used = np.flatnonzero(weight > 0)
+    rows = _vertex_rows(m, posed)[used] / scale
+    hessian = (rows * weight[used, None]).T @ rows + j_p.T @ j_p
+    gradient = rows.T @ weighted_r[used] + j_p.T @ r_p
+    return _Linearization(energy, hessian, gradient)
+
+
+def _apply_step(m: FitModel, s: _State, posed: _Posed, step: np.ndarray) -> _State:
+    """New state after translation and world-axis rotation increments about the posed joints."""
+    n_groups = len(m.bones)
+    out = s.copy()
+    out.transl = s.transl + step[:3]
+    deltas = Rotation.from_rotvec(step[3:3 + 3 * n_groups].reshape(n_groups, 3)).as_matrix()
+    for b in range(n_groups):
+        parent_r = np.eye(3) if m.parent[b] < 0 else posed.glob_r[m.parent[b]]
+        # R_b <- G_parent^T R(delta) G_parent R_b: a world rotation about the posed joint (see module doc)
+        out.rot[b] = parent_r.T @ deltas[b] @ parent_r @ s.rot[b]
+    # a root rotation about the posed root joint p0 = t + j0 keeps t unchanged (the joint is the pivot)
+    out.betas = s.betas + step[3 + 3 * n_groups:]
+    return out
+
+
+# ---- the fit ---------------------------------------------------------------------------------------------------
+
+
+def _check_scan(points) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ScanError(f"scan points must be an array of shape (P, 3), got {points.shape}", reason="empty")
+    if len(points) < 100:
+        raise ScanError(f"scan has {len(points)} points, at least 100 are needed to fit a body", reason="too_few_points")
+    if not np.isfinite(points).all():
+        raise ScanError("scan contains NaN or infinite coordinates; remove them or re-export the scan",
+                        reason="non_finite")
+    return points
+
+
+def _initial_state(m: FitModel, scan: np.ndarray, yaw: float) -> _State:
+    k = m.space.n_components
+    rot = m.a_pose_rot.copy()
+    rot[0] = Rotation.from_euler("z", yaw).as_matrix()
+    s = _State(rot, np.zeros(3), np.zeros(k))
+    verts = _evaluate(m, s).verts
+    lo, hi = np.percentile(scan, [1, 99], axis=0)
+    s.transl = np.array([(lo[0] + hi[0]) / 2 - (verts[:, 0].min() + verts[:, 0].max()) / 2,
+                         (lo[1] + hi[1]) / 2 - (verts[:, 1].min() + verts[:, 1].max()) / 2,
+                         scan[:, 2].min() - verts[:, 2].min()])
+    return s
+
+
+def facing_candidates(scan: np.ndarray) -> list[float]:
+    """Yaw angles (radians) that turn the body's left-right axis (canonical x) onto the scan's widest
+    horizontal direction: two candidates, half a turn apart."""
+    xy = scan[:, :2] - scan[:, :2].mean(0)
+    _, vecs = np.linalg.eigh(xy.T @ xy)
+    axis = vecs[:, -1]
+    yaw = float(np.arctan2(axis[1], axis[0]))
+    return [yaw, yaw + np.pi]
+
+
+def _free_parameters(m: FitModel, rigid: bool) -> np.ndarray:
+    """Indices of the parameters optimized: all, or only translation, root rotation and betas."""
+    n_groups, k = len(m.bones), m.space.n_components
+    n_params = 3 + 3 * n_groups + k
+    if not rigid:
+        return np.arange(n_params)
+    return np.r_[0:6, 3 + 3 * n_groups:n_params]
+
+
+def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid=()):
+    """Levenberg-Marquardt on one stage's scan points, one iteration per trust radius.
+
+    Each iteration linearizes at the current state (correspondences recomputed) and raises the damping until
+    a step lowers the energy; rotation steps are capped at `max_rotation_step`. `rigid[i]` true: iteration i
+    moves only the body as a whole. Returns (state, posed, energy, converged).
+    """
+    lam = cfg.damping
+    converged = False
+    n_rot = 3 * len(m.bones)
+    posed = _evaluate(m, s)
+    match = _match(posed, stage)
+    scan = stage.points
+    energy = np.inf
+    for i, radius in enumerate(radii):
+        lin = _linearize(m, s, posed, match, scan, radius, cfg)
+        energy = lin.energy
+        free = _free_parameters(m, i < len(rigid) and rigid[i])
+        h, g = lin.hessian[np.ix_(free, free)], lin.gradient[free]
+        diag = np.diag(h) + 1e-9
+        for _ in range(8):
+            step = np.zeros(len(lin.gradient))
+            step[free] = np.linalg.solve(h + lam * np.diag(diag), -g)
+            biggest = np.abs(step[3:3 + n_rot]).max()
+            if biggest > cfg.max_rotation_step:
+                step *= cfg.max_rotation_step / biggest
+            trial = _apply_step(m, s, posed, step)
+            trial_posed = _evaluate(m, trial)
+            trial_match = _match(trial_posed, stage)
+            trial_energy = _linearize(m, trial, trial_posed, trial_match, scan, radius, cfg,
+                                      need_jacobian=False).energy
+            if trial_energy <= lin.energy:
+                converged = lin.energy - trial_energy < cfg.tolerance * lin.energy
+                s, posed, match, energy = trial, trial_posed, trial_match, trial_energy
+                lam = max(lam / 3, 1e-7)
+                break
+            lam *= 4
+        else:
+            converged = True  # no step lowers the energy: a minimum at this radius
+    return s, posed, energy, converged
+
+
+def project_scan(model: FitModel, points, config: FitConfig | None = None) -> FitResult:
+    """g(S): fit pose and whitened shape coefficients to scan points (P, 3) in the pipeline frame
+    (metres, z up, on the floor z=0). Deterministic for the same inputs."""
+    from bliss_core.chamfer import ScanIndex, chamfer
+
+    t0 = time.perf_counter()
+    cfg = config or model.config
+    scan = _check_scan(points)
+    rng = np.random.default_rng(cfg.seed)
+    coarse = scan[rng.choice(len(scan), min(cfg.coarse_points, len(scan)), replace=False)]
+    fine = scan[rng.choice(len(scan), min(cfg.fine_points, len(scan)), replace=False)]
+    # trust radii: annealed over the coarse and fine stages, the last two iterations at the final radius
+    n_total = cfg.coarse_iterations + cfg.fine_iterations
+    radii = np.r_[np.geomspace(*cfg.trust_radius, n_total - 2), [cfg.trust_radius[1]] * 2]
+    coarse_radii, fine_radii = radii[:cfg.coarse_iterations], radii[cfg.coarse_iterations:]
+    rigid = [True] * cfg.rigid_iterations
+    coarse_stage = _Stage.of(coarse)
+
+    # facing: run the coarse stage from each candidate, keep the one with the lower energy
+    best = None
+    for yaw in facing_candidates(coarse):
+        state, _, energy, _ = _iterate(model, _initial_state(model, coarse, yaw), coarse_stage, coarse_radii,
+                                       cfg, rigid)
+        if best is None or energy < best[1]:
+            best = (state, energy)
+    fine_cfg = dataclasses.replace(cfg, **{k: getattr(cfg, k) * cfg.fine_prior_scale for k in
+                                           ("pose_prior_weight", "upright_prior_weight", "shape_prior_weight")})
+    s, posed, _, converged = _iterate(model, best[0], _Stage.of(fine, scan), fine_radii, fine_cfg)
+
+    score = chamfer(posed.verts, ScanIndex(scan))
+    ok = converged and score.chamfer_mm <= cfg.max_fit_chamfer_mm
+    message = "" if ok else (f"fit Chamfer {score.chamfer_mm:.1f} mm exceeds {cfg.max_fit_chamfer_mm} mm"
+                             if score.chamfer_mm > cfg.max_fit_chamfer_mm else "energy still decreasing")
+    pose = np.zeros(model.template.n_joints * 3 + 3)
+    aa = pose[:-3].reshape(-1, 3)
+    aa[model.bones] = _rotation_log(s.rot)
+    pose[-3:] = s.transl
+    x0 = model.space.mean + model.basis @ s.betas
+    yaw = float(np.degrees(Rotation.from_matrix(s.rot[0]).as_euler("zyx")[0]))
+    return FitResult(betas=s.betas, pose=pose, translation=s.transl.copy(), x0=x0, posed=posed.verts,
+                     fit_chamfer_mm=float(score.chamfer_mm), iterations=cfg.coarse_iterations * 2 + cfg.fine_iterations,
+                     converged=bool(ok), seconds=time.perf_counter() - t0, yaw_deg=yaw, message=message)

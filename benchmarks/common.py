@@ -1,0 +1,30 @@
+"""Shared helpers of the benchmarks: the machine they ran on, medians, and the demo workspace."""
+
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+PROJECT = Path(__file__).resolve().parents[1]
+
+
+def machine() -> str:
+    cpu = "unknown cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=PROJECT, capture_output=True,
+                            text=True).stdout.strip()
+    load = os.getloadavg()[0]
+    return (f"{cpu}; nproc {os.cpu_count()}; python {platform.python_version()}; commit {commit}; "
+            f"load average at start {load:.2f}")
+
+
+def median(values) -> float:
+    return float(np.median(np.asarray(values, dtype=float)))

@@ -46,7 +46,8 @@ class FitConfig:
 
     coarse_points: int = 3000  # scan points used in the first iterations (and the facing search)
     fine_points: int = 10000  # scan points used afterwards
-    coarse_iterations: int = 8  # run once per facing candidate
+    facing_iterations: int = 6  # coarse iterations run from each facing candidate before one is chosen
+    coarse_iterations: int = 16  # iterations on the coarse scan subset, the facing ones included
     fine_iterations: int = 8
     trust_radius: tuple[float, float] = (0.15, 0.02)  # model->scan inclusion radius, annealed start -> end
     robust_scale: float = 0.5  # Geman-McClure scale of the scan->model residuals, relative to the trust radius
@@ -65,7 +66,7 @@ class FitConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("coarse_points", "fine_points", "coarse_iterations", "fine_iterations"):
+        for name in ("coarse_points", "fine_points", "facing_iterations", "coarse_iterations", "fine_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"fit config: {name} must be >= 1, got {getattr(self, name)}")
         for name in ("robust_scale", "residual_scale", "pose_prior_deg", "max_fit_chamfer_mm"):
@@ -195,7 +196,7 @@ class _State:
 @dataclass
 class _Posed:
     verts: np.ndarray  # (V, 3)
-    per_group: np.ndarray  # (V, G, 3) A_g v
+    weighted: np.ndarray  # (G, V, 3) w_g(v) A_g v: the posed vertices are its sum over groups
     glob_r: np.ndarray
     glob_t: np.ndarray
     joints_posed: np.ndarray  # (G, 3)
@@ -207,11 +208,11 @@ def _evaluate(m: FitModel, s: _State) -> _Posed:
     x0 = m.space.mean + m.basis @ s.betas
     joints = m.joint_mean + m.joint_basis @ s.betas
     glob_r, glob_t = _chain(m, s.rot, joints, s.transl)
-    # per_group[v, g] = R_g x0_v + t_g
-    per_group = np.einsum("gij,vj->vgi", glob_r, x0) + glob_t[None]
-    verts = np.einsum("vg,vgi->vi", m.weights, per_group)
+    # weighted[g, v] = w_g(v) (R_g x0_v + t_g)
+    weighted = m.weights.T[..., None] * (x0 @ glob_r.transpose(0, 2, 1) + glob_t[:, None])
+    verts = weighted.sum(0)
     joints_posed = np.einsum("gij,gj->gi", glob_r, joints) + glob_t
-    return _Posed(verts, per_group, glob_r, glob_t, joints_posed, joints,
+    return _Posed(verts, weighted, glob_r, glob_t, joints_posed, joints,
                   vertex_normals(verts, m.faces, m.vertex_faces))
 
 
@@ -228,13 +229,17 @@ def _vertex_rows(m: FitModel, posed: _Posed) -> np.ndarray:
     Every residual of the fit is n_v . (v - s) for some vertex v, so its Jacobian row is the row of v.
     Parameter order: translation (3), one rotation increment per optimized bone (G*3), betas (K).
     """
-    w, pg, normals = m.weights, posed.per_group, posed.normals
-    # u[v, b] = sum_{g in subtree(b)} w[v, g] (A_g v - p_b)
+    w, normals = m.weights, posed.normals
     n_verts, n_groups = w.shape
-    wp = (w[:, :, None] * pg).transpose(1, 0, 2).reshape(n_groups, -1)  # (G, V*3)
-    u = (m.in_subtree @ wp).reshape(n_groups, n_verts, 3).transpose(1, 0, 2)
-    u -= (w @ m.in_subtree.T)[..., None] * posed.joints_posed[None]
-    rot_rows = np.cross(u, normals[:, None, :]).reshape(len(w), -1)  # n.(delta x u) = delta.(u x n)
+    # u[b, v] = sum_{g in subtree(b)} w_g(v) (A_g v - p_b)
+    u = (m.in_subtree @ posed.weighted.reshape(n_groups, -1)).reshape(n_groups, n_verts, 3)
+    u -= (m.in_subtree @ w.T)[..., None] * posed.joints_posed[:, None, :]
+    n = normals[None]
+    rot_rows = np.empty_like(u)  # n.(delta x u) = delta.(u x n); np.cross is slow on small last axes
+    rot_rows[..., 0] = u[..., 1] * n[..., 2] - u[..., 2] * n[..., 1]
+    rot_rows[..., 1] = u[..., 2] * n[..., 0] - u[..., 0] * n[..., 2]
+    rot_rows[..., 2] = u[..., 0] * n[..., 1] - u[..., 1] * n[..., 0]
+    rot_rows = rot_rows.transpose(1, 0, 2).reshape(n_verts, -1)
     # shape: d v / d beta = sum_g w_g (R_g basis_v + d t_g / d beta)
     blended_r = (w @ posed.glob_r.reshape(len(m.bones), 9)).reshape(-1, 3, 3)
     rn = np.einsum("vji,vj->vi", blended_r, normals)  # n^T R_blend
@@ -473,20 +478,23 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None) -> Fi
     # trust radii: annealed over the coarse and fine stages, the last two iterations at the final radius
     n_total = cfg.coarse_iterations + cfg.fine_iterations
     radii = np.r_[np.geomspace(*cfg.trust_radius, n_total - 2), [cfg.trust_radius[1]] * 2]
-    coarse_radii, fine_radii = radii[:cfg.coarse_iterations], radii[cfg.coarse_iterations:]
+    n_facing = min(cfg.facing_iterations, cfg.coarse_iterations)
+    facing_radii, coarse_radii = radii[:n_facing], radii[n_facing:cfg.coarse_iterations]
+    fine_radii = radii[cfg.coarse_iterations:]
     rigid = [True] * cfg.rigid_iterations
     coarse_stage = _Stage.of(coarse)
 
-    # facing: run the coarse stage from each candidate, keep the one with the lower energy
+    # facing: start the coarse stage from each candidate, continue the one with the lower energy
     best = None
     for yaw in facing_candidates(coarse):
-        state, _, energy, _ = _iterate(model, _initial_state(model, coarse, yaw), coarse_stage, coarse_radii,
+        state, _, energy, _ = _iterate(model, _initial_state(model, coarse, yaw), coarse_stage, facing_radii,
                                        cfg, rigid)
         if best is None or energy < best[1]:
             best = (state, energy)
+    s, _, _, _ = _iterate(model, best[0], coarse_stage, coarse_radii, cfg)
     fine_cfg = dataclasses.replace(cfg, **{k: getattr(cfg, k) * cfg.fine_prior_scale for k in
                                            ("pose_prior_weight", "upright_prior_weight", "shape_prior_weight")})
-    s, posed, _, converged = _iterate(model, best[0], _Stage.of(fine, scan), fine_radii, fine_cfg)
+    s, posed, _, converged = _iterate(model, s, _Stage.of(fine, scan), fine_radii, fine_cfg)
 
     score = chamfer(posed.verts, ScanIndex(scan))
     ok = converged and score.chamfer_mm <= cfg.max_fit_chamfer_mm
@@ -499,5 +507,5 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None) -> Fi
     x0 = model.space.mean + model.basis @ s.betas
     yaw = float(np.degrees(Rotation.from_matrix(s.rot[0]).as_euler("zyx")[0]))
     return FitResult(betas=s.betas, pose=pose, translation=s.transl.copy(), x0=x0, posed=posed.verts,
-                     fit_chamfer_mm=float(score.chamfer_mm), iterations=cfg.coarse_iterations * 2 + cfg.fine_iterations,
+                     fit_chamfer_mm=float(score.chamfer_mm), iterations=n_facing + cfg.coarse_iterations + cfg.fine_iterations,
                      converged=bool(ok), seconds=time.perf_counter() - t0, yaw_deg=yaw, message=message)

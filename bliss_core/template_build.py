@@ -35,8 +35,11 @@ class TemplateBuildConfig:
     target_verts: int = 6890  # decimation target (SMPL-sized)
     n_regressor_bodies: int = 1200  # sampled adults the joint regressor is fitted on
     n_holdout_bodies: int = 200  # further adults its error is measured on
-    regressor_neighbours: int = 512  # template vertices each joint is regressed from
-    regressor_ridge: float = 1e-8  # ridge on the regressor weights (relative to the data's scale)
+    regressor_neighbours: int = 1024  # template vertices each joint is regressed from
+    # Ridge on the regressor weights (relative to the data's scale). Without it the weights cancel in large
+    # amounts (a row's norm up to 140): 1 mm of vertex noise then moves joints by centimetres. 1e-5 keeps
+    # the held-out error under 0.5 mm and the noise gain (row norm) under 5.
+    regressor_ridge: float = 1e-5
     seed: int = 20261212
     local_change_scale: float = 0.5
     batch_size: int = 50
@@ -197,6 +200,7 @@ def build_anny_7k(config: TemplateBuildConfig, digest: str, log=print) -> tuple[
         n_verts=len(verts), n_faces=len(low_faces), n_joints=len(bodies.bone_labels),
         regressor_heldout_mean_mm=float(err.mean() * 1000), regressor_heldout_p99_mm=float(np.percentile(err, 99) * 1000),
         regressor_heldout_max_mm=float(err.max() * 1000),
+        regressor_noise_gain_max=float(np.sqrt(np.asarray(regressor.multiply(regressor).sum(1))).max()),
         decimation_offset_mm=_offset_mm(low_verts, verts), timings=timings,
         built_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     return template, manifest

@@ -102,6 +102,15 @@ def test_joint_regressor_is_accurate_on_unseen_bodies(template, built_template, 
     assert err.mean() < 1.0
 
 
+def test_joint_regressor_does_not_amplify_vertex_noise(template):
+    # joints of a registration must not jump when its vertices carry millimetre noise
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0, 0.001, template.verts.shape)
+    moved = np.linalg.norm(template.joints(template.verts + noise) - template.joints(template.verts), axis=1)
+    assert moved.mean() < np.linalg.norm(noise, axis=1).mean()  # on average, joints move less than vertices
+    assert moved.max() < 0.01
+
+
 def test_joint_regressor_commutes_with_translation(template):
     shift = np.array([0.3, -1.2, 0.7])
     np.testing.assert_allclose(template.joints(template.verts + shift), template.joints(template.verts) + shift,

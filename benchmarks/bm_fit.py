@@ -4,7 +4,8 @@
 
 PCA (k=11) from the `registered_pca` split's ground truth, projection of the `eval` split: canonical v2v of
 X0 (the paper's "PCA only"), posed v2v, fit Chamfer, seconds per scan (medians and 90th percentiles), and
-the PCA floor (orthogonal projection of the true canonical body).
+the PCA floor (orthogonal projection of the true canonical body). With --baselines, the paper's two non-rigid
+baselines (small-displacement and edge-preserving offsets) run from each fit, with their v2v and seconds.
 """
 
 import argparse
@@ -17,6 +18,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks.common import PROJECT, machine  # noqa: E402
 from bliss_core import tables  # noqa: E402
+from bliss_core.baselines import NonRigidConfig, register_nonrigid  # noqa: E402
 from bliss_core.fit import FitModel, project_scan  # noqa: E402
 from bliss_core.metrics import v2v_cm  # noqa: E402
 from bliss_core.shape_space import fit_shape_space, project, reconstruct  # noqa: E402
@@ -30,6 +32,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("workspace", nargs="?", default=str(PROJECT / "data" / "demo"))
     p.add_argument("--scans", type=int, default=30)
+    p.add_argument("--baselines", action="store_true", help="also run the two non-rigid baselines from each fit")
     args = p.parse_args()
     print("# machine:", machine(), "; threads: 1")
     template = load_template(template_path(PROJECT / "data"))
@@ -48,11 +51,20 @@ def main() -> None:
             floor=v2v_cm(reconstruct(space, project(space, gt["canonical_verts"].astype(np.float64))),
                          gt["canonical_verts"]),
             chamfer=r.fit_chamfer_mm, seconds=r.seconds, converged=r.converged))
+        if args.baselines:
+            for kind in ("displacement", "edge"):
+                b = register_nonrigid(template, r.x0, r.pose, scan.points, NonRigidConfig(kind=kind, threads=1))
+                rows[-1][f"{kind}_v2v"] = v2v_cm(b.canonical, gt["canonical_verts"])
+                rows[-1][f"{kind}_seconds"] = b.seconds
     print(f"# PCA from {len(train)} registered_pca truths (k=11), {len(rows)} eval scans of {args.workspace}")
     print(f"{'figure':34s} {'median':>8s} {'p90':>8s} {'max':>8s}")
     for key, label in (("v2v", "canonical v2v of X0 (cm)"), ("posed", "posed v2v (cm)"),
                        ("floor", "PCA floor: projected truth (cm)"), ("chamfer", "fit Chamfer (mm)"),
-                       ("seconds", "seconds per scan (1 thread)")):
+                       ("seconds", "seconds per scan (1 thread)"),
+                       *((("displacement_v2v", "BASELINE 1 (displacement) v2v (cm)"),
+                          ("displacement_seconds", "BASELINE 1 seconds per scan"),
+                          ("edge_v2v", "BASELINE 2 (edge) v2v (cm)"), ("edge_seconds", "BASELINE 2 seconds per scan"))
+                         if args.baselines else ())):
         v = np.array([r[key] for r in rows])
         print(f"{label:34s} {np.median(v):8.3f} {np.percentile(v, 90):8.3f} {v.max():8.3f}")
     print(f"converged (flagged good): {sum(r['converged'] for r in rows)}/{len(rows)}")

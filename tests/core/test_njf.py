@@ -1,0 +1,374 @@
+"""bliss_core.njf: identity start, features against naive oracles, determinism, training, inference, checkpoints."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from bliss_core import njf
+from bliss_core import poisson as po
+from bliss_core.errors import BlissError, ConfigError
+from tests.core.test_poisson import icosphere, naive_jacobians
+
+# ---- input builders (also used by benchmarks/bm_njf.py) -----------------------------------------------------
+
+def tiny_config(**changes) -> njf.NJFConfig:
+    """Small, fast settings for tests."""
+    base = dict(width=16, depth=2, code_width=8, n_scan_points=64, n_shape_points=32, n_neighbours=4,
+                smoothing_steps=2, epochs=3, lr=3e-3, validation_fraction=0.0, threads=1, device="cpu")
+    base.update(changes)
+    return njf.NJFConfig(**base)
+
+
+def deformed(verts: np.ndarray, seed: int) -> np.ndarray:
+    """A smooth, seed-dependent deformation of a vertex set (V, 3): anisotropic scale plus a bump."""
+    rng = np.random.default_rng(seed)
+    scale = 1.0 + 0.15 * rng.standard_normal(3)
+    bump = 0.1 * np.exp(-((verts - rng.standard_normal(3)) ** 2).sum(1, keepdims=True))
+    return verts * scale + bump * verts
+
+
+def surface_points(verts: np.ndarray, faces: np.ndarray, n: int, seed: int, noise: float = 0.005) -> np.ndarray:
+    """n noisy points (n, 3) sampled uniformly in barycentric coordinates over random faces of a mesh."""
+    rng = np.random.default_rng(seed)
+    t = rng.integers(0, len(faces), n)
+    w = rng.dirichlet(np.ones(3), n)
+    return np.einsum("pa,pai->pi", w, verts[faces[t]]) + noise * rng.standard_normal((n, 3))
+
+
+def make_pairs(system: po.PoissonSystem, n: int, seed: int = 0, n_points: int = 500):
+    """n stand-in pairs (x0, scan_canonical, target): x0 a mild deformation, target a stronger one."""
+    pairs = []
+    for i in range(n):
+        target = deformed(system.verts, seed + i)
+        x0 = 0.5 * (system.verts + target) + 0.02 * system.verts  # halfway: the "PCA fit" misses detail
+        pairs.append((x0, surface_points(target, system.faces, n_points, seed + 100 + i), target))
+    return pairs
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return po.poisson_system(*icosphere(2))
+
+
+@pytest.fixture(scope="module")
+def samples(sphere):
+    cfg = tiny_config()
+    return [njf.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in make_pairs(sphere, 3)]
+
+
+@pytest.fixture(scope="module")
+def trained(sphere, samples):
+    return njf.train_njf(sphere, samples, tiny_config(), progress=False)
+
+
+def state_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+# ---- identity start and the parameterization --------------------------------------------------------------
+
+
+def test_untrained_model_reproduces_x0(sphere, samples):
+    model = njf.NJFModel(tiny_config())
+    pairs = make_pairs(sphere, 3)
+    for pred, (x0, _, _) in zip(njf.predict(model, sphere, samples), pairs):
+        np.testing.assert_allclose(pred, x0, atol=1e-12)
+
+
+def test_untrained_model_reproduces_x0_on_template(template):
+    system = po.poisson_system(template.verts, template.faces)
+    cfg = tiny_config()
+    x0 = deformed(template.verts, 3)
+    scan = surface_points(x0, template.faces, 2000, 4)
+    sample = njf.prepare_sample(system, x0, scan, config=cfg)
+    (pred,) = njf.predict(njf.NJFModel(cfg), system, [sample])
+    np.testing.assert_allclose(pred, x0, atol=1e-10)
+
+
+def test_perfect_deltas_reach_target(sphere, samples):
+    """A = (J(X) - J(X0)) B integrates to the target exactly: zero loss is reachable."""
+    s = samples[0]
+    deltas = (s.target_tangent - s.base_tangent).float()[None]
+    P = njf.jacobians_of(sphere, s.base_jacobians[None], deltas.double())
+    verts = po.PoissonSolve.apply(P, sphere)
+    np.testing.assert_allclose(verts[0].numpy(), s.target.numpy(), atol=1e-10)
+    _, vertex, jacobian = njf.losses(tiny_config(), [s], deltas.double(), verts, "cpu")
+    assert vertex.item() < 1e-12 and jacobian.item() < 1e-12
+
+
+# ---- features against naive oracles -----------------------------------------------------------------------
+
+
+def naive_vertex_normals(verts, faces):
+    out = np.zeros_like(verts)
+    for a, b, c in faces:
+        n = np.cross(verts[b] - verts[a], verts[c] - verts[a])  # length 2 * area: area weighting
+        for v in (a, b, c):
+            out[v] += n
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def test_vertex_normals_match_naive(sphere):
+    x = deformed(sphere.verts, 5)
+    np.testing.assert_allclose(njf.vertex_normals(sphere, x), naive_vertex_normals(x, sphere.faces), atol=1e-12)
+
+
+def test_face_features_match_naive(sphere):
+    cfg = tiny_config(n_neighbours=3, smoothing_steps=0)
+    x0, scan, _ = make_pairs(sphere, 1, seed=9)[0]
+    feats = njf.face_features(sphere, x0, scan, cfg)
+    assert feats.shape == (sphere.n_faces, njf.FACE_FEATURES)
+    faces = sphere.faces
+    n = naive_vertex_normals(x0, faces)
+    # per vertex: mean of the 3 nearest scan points (brute force), offset, along-normal, nearest distance
+    d = np.linalg.norm(scan[None] - x0[:, None], axis=2)
+    near = np.argsort(d, axis=1)[:, :3]
+    offsets = scan[near].mean(1) - x0
+    offsets *= np.minimum(1, cfg.max_offset_m / np.linalg.norm(offsets, axis=1, keepdims=True))
+    along = (offsets * n).sum(1)
+    nearest = np.minimum(d.min(1), cfg.max_offset_m)
+    c = x0[faces].mean(1) - x0.mean(0)
+    fn = np.cross(x0[faces[:, 1]] - x0[faces[:, 0]], x0[faces[:, 2]] - x0[faces[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    J0 = naive_jacobians(sphere.verts, faces, x0) @ sphere.frames
+    Je = (naive_jacobians(sphere.verts, faces, along[:, None] * n) @ sphere.frames).reshape(-1, 6)
+    want = np.concatenate([c, fn, J0.reshape(-1, 6), offsets[faces].mean(1), along[faces],
+                           nearest[faces].max(1, keepdims=True), Je, along[faces], Je], axis=1)
+    np.testing.assert_allclose(feats, want, atol=1e-9)
+
+
+def test_smoothing_averages_one_ring(sphere):
+    S = njf._topology(sphere).smoothing
+    v = 7
+    ring = np.unique(sphere.faces[(sphere.faces == v).any(1)])
+    x = np.random.default_rng(0).standard_normal(sphere.n_verts)
+    assert (S @ x)[v] == pytest.approx(x[ring].mean())
+
+
+# ---- training ----------------------------------------------------------------------------------------------
+
+
+def test_training_lowers_loss_on_one_pair(sphere, samples):
+    model, history = njf.train_njf(sphere, samples[:1], tiny_config(epochs=25), progress=False)
+    assert history["loss"][-1] < 0.5 * history["loss"][0]
+    assert len(history["loss"]) == 25 and history["steps"] == 25
+    assert history["seconds"] > 0 and history["seconds_per_step"] > 0
+    pair = make_pairs(sphere, 1)[0]
+    (pred,) = njf.predict(model, sphere, samples[:1])
+    assert np.linalg.norm(pred - pair[2], axis=1).mean() < np.linalg.norm(pair[0] - pair[2], axis=1).mean()
+
+
+def test_training_is_deterministic(sphere, samples, trained):
+    model_a, hist_a = trained
+    model_b, hist_b = njf.train_njf(sphere, samples, tiny_config(), progress=False)
+    assert state_equal(model_a.state_dict(), model_b.state_dict())
+    assert hist_a["loss"] == hist_b["loss"]
+    model_c, _ = njf.train_njf(sphere, samples, tiny_config(seed=1), progress=False)
+    assert not state_equal(model_a.state_dict(), model_c.state_dict())
+
+
+def test_training_leaves_global_rng_and_threads_alone(sphere, samples):
+    torch.manual_seed(123)
+    threads = torch.get_num_threads()
+    njf.train_njf(sphere, samples[:1], tiny_config(epochs=1, threads=1), progress=False)
+    assert torch.get_num_threads() == threads
+    after = torch.rand(1)
+    torch.manual_seed(123)
+    assert torch.equal(after, torch.rand(1))
+
+
+def test_warm_start(sphere, samples, trained):
+    model, hist = trained
+    warm, warm_hist = njf.train_njf(sphere, samples, tiny_config(epochs=1), init_state=model, progress=False)
+    assert warm_hist["loss"][0] < hist["loss"][0]
+    assert torch.equal(warm.feature_mean, model.feature_mean)
+    with pytest.raises(ValueError, match="init_state"):
+        njf.train_njf(sphere, samples, tiny_config(width=32), init_state=model.state_dict(), progress=False)
+
+
+def test_training_with_regularization_and_batches_runs(sphere, samples):
+    cfg = tiny_config(epochs=2, batch_size=2, weight_decay=0.01, feature_noise=0.1)
+    _, history = njf.train_njf(sphere, samples, cfg, progress=False)
+    assert history["steps"] == 4 and np.isfinite(history["loss"]).all()
+
+
+def test_validation_keeps_best_epoch(sphere):
+    cfg = tiny_config(epochs=6, validation_fraction=0.25)
+    samples = [njf.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in make_pairs(sphere, 4)]
+    model, history = njf.train_njf(sphere, samples, cfg, progress=False)
+    assert history["n_train"] == 3 and history["n_validation"] == 1 and history["steps"] == 18
+    val = history["validation_loss"]
+    assert len(val) == 6 and history["best_epoch"] == int(np.argmin(val)) + 1
+    held_out = [s for s in samples if njf._validation_loss(model, sphere, [s], cfg, "cpu") == pytest.approx(min(val))]
+    assert len(held_out) == 1  # the returned weights are those of the best epoch
+
+
+def test_training_needs_targets(sphere):
+    x0, scan, _ = make_pairs(sphere, 1)[0]
+    sample = njf.prepare_sample(sphere, x0, scan, config=tiny_config())
+    with pytest.raises(ValueError, match="no target"):
+        njf.train_njf(sphere, [sample], tiny_config(), progress=False)
+    with pytest.raises(ValueError, match="no samples"):
+        njf.train_njf(sphere, [], tiny_config(), progress=False)
+
+
+# ---- inference ---------------------------------------------------------------------------------------------
+
+
+def test_predict_batch_equals_single(sphere, samples, trained):
+    model, _ = trained
+    batched = njf.predict(model, sphere, samples, batch_size=3)
+    single = [njf.predict(model, sphere, [s])[0] for s in samples]
+    for a, b in zip(batched, single):
+        assert a.shape == (sphere.n_verts, 3)
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_predict_keeps_x0_centroid_and_tracks_no_gradient(sphere, samples, trained):
+    model, _ = trained
+    preds = njf.predict(model, sphere, samples)
+    for pred, (x0, _, _) in zip(preds, make_pairs(sphere, 3)):
+        np.testing.assert_allclose(pred.mean(0), x0.mean(0), atol=1e-9)
+    assert all(p.grad is None for p in model.parameters())
+
+
+def test_predict_rejects_mismatched_samples(sphere, samples, trained):
+    model, _ = trained
+    x0, scan, _ = make_pairs(sphere, 1)[0]
+    other = njf.prepare_sample(sphere, x0, scan, config=tiny_config(n_neighbours=2))
+    with pytest.raises(ValueError, match="n_neighbours"):
+        njf.predict(model, sphere, [other])
+    bigger = po.poisson_system(*icosphere(3))
+    with pytest.raises(ValueError, match="another template"):
+        njf.predict(model, bigger, samples)
+
+
+def test_prepare_sample_checks_inputs(sphere):
+    x0, scan, target = make_pairs(sphere, 1)[0]
+    cfg = tiny_config()
+    with pytest.raises(ValueError, match=r"x0 must have shape"):
+        njf.prepare_sample(sphere, x0[:-1], scan, config=cfg)
+    with pytest.raises(ValueError, match=r"scan_canonical must have shape"):
+        njf.prepare_sample(sphere, x0, scan[:, :2], config=cfg)
+    with pytest.raises(ValueError, match="fewer than n_neighbours"):
+        njf.prepare_sample(sphere, x0, scan[:2], config=cfg)
+    bad = scan.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        njf.prepare_sample(sphere, x0, bad, config=cfg)
+    with pytest.raises(ValueError, match="target must have shape"):
+        njf.prepare_sample(sphere, x0, scan, target[:5], config=cfg)
+
+
+def test_prepare_sample_is_deterministic_and_does_not_mutate(sphere):
+    x0, scan, target = make_pairs(sphere, 1)[0]
+    copies = [a.copy() for a in (x0, scan, target)]
+    a = njf.prepare_sample(sphere, x0, scan, target, config=tiny_config())
+    b = njf.prepare_sample(sphere, x0, scan, target, config=tiny_config())
+    for f in dataclasses.fields(njf.Sample):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        assert torch.equal(va, vb) if isinstance(va, torch.Tensor) else va == vb
+    for arr, copy in zip((x0, scan, target), copies):
+        np.testing.assert_array_equal(arr, copy)
+
+
+# ---- config ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("change", [dict(width=0), dict(depth=-1), dict(epochs=1.5), dict(lr=0.0),
+                                    dict(lr_final_ratio=0.0), dict(threads=0), dict(device="tpu"),
+                                    dict(vertex_loss_weight=-1.0), dict(vertex_loss_weight=0, jacobian_loss_weight=0),
+                                    dict(max_offset_m=float("nan")), dict(n_neighbours=True)])
+def test_config_validation(change):
+    with pytest.raises(ConfigError):
+        njf.NJFConfig(**change)
+
+
+def test_config_json_round_trip():
+    cfg = tiny_config(seed=5, threads=None)
+    assert njf.NJFConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(ConfigError, match="unknown"):
+        njf.NJFConfig.from_json(json.dumps({"wdith": 3}))
+
+
+# ---- checkpoints -------------------------------------------------------------------------------------------
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(sphere, samples, trained, tmp_path):
+    model, _ = trained
+    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    loaded = njf.load_checkpoint(path, sphere)
+    assert loaded.config == model.config and not loaded.training
+    assert state_equal(loaded.state_dict(), model.state_dict())
+    for a, b in zip(njf.predict(model, sphere, samples), njf.predict(loaded, sphere, samples)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_tampered_checkpoint_fails(sphere, trained, tmp_path):
+    model, _ = trained
+    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    data = bytearray(path.read_bytes())
+    data[-5] ^= 0x01  # one bit of the last tensor
+    path.write_bytes(bytes(data))
+    with pytest.raises(njf.NJFCheckpointError, match="content hash"):
+        njf.load_checkpoint(path, sphere)
+
+
+def test_checkpoint_with_edited_metadata_fails(sphere, trained, tmp_path):
+    from safetensors.torch import load_file, save_file
+    from safetensors import safe_open
+
+    model, _ = trained
+    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata()
+    meta["config"] = meta["config"].replace('"lr": 0.003', '"lr": 0.1')
+    save_file(load_file(path), path, metadata=meta)
+    with pytest.raises(njf.NJFCheckpointError, match="content hash"):
+        njf.load_checkpoint(path, sphere)
+
+
+def test_truncated_or_foreign_checkpoint_fails(sphere, trained, tmp_path):
+    model, _ = trained
+    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(njf.NJFCheckpointError, match="not a readable"):
+        njf.load_checkpoint(path, sphere)
+    torch.save(model.state_dict(), path)  # a pickle, not safetensors
+    with pytest.raises(njf.NJFCheckpointError):
+        njf.load_checkpoint(path, sphere)
+    with pytest.raises(FileNotFoundError):
+        njf.load_checkpoint(tmp_path / "missing.safetensors", sphere)
+
+
+def test_wrong_shape_checkpoint_fails(sphere, trained, tmp_path):
+    """A checkpoint with a valid hash whose tensors do not fit the network of its config."""
+    from safetensors.torch import save_file
+
+    model, _ = trained
+    tensors = {k: v.clone() for k, v in model.state_dict().items()}
+    tensors["head.weight"] = torch.zeros(6, 99)
+    meta = {"format": njf.FORMAT_NAME, "format_version": str(njf.FORMAT_VERSION), "config": model.config.to_json(),
+            "topology": model.topology, "face_features": str(njf.FACE_FEATURES)}
+    meta["content_sha256"] = njf._content_hash(tensors, meta)
+    path = tmp_path / "wrong.safetensors"
+    save_file(tensors, path, metadata=meta)
+    with pytest.raises(njf.NJFCheckpointError, match="wrong shapes.*head.weight"):
+        njf.load_checkpoint(path, sphere)
+
+
+def test_checkpoint_for_another_template_fails(trained, tmp_path):
+    model, _ = trained
+    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    with pytest.raises(njf.NJFCheckpointError, match="another template") as info:
+        njf.load_checkpoint(path, po.poisson_system(*icosphere(3)))
+    assert isinstance(info.value, BlissError) and isinstance(info.value, ValueError)
+
+
+def test_save_checks_config(trained, tmp_path):
+    model, _ = trained
+    with pytest.raises(ConfigError, match="do not match"):
+        njf.save_checkpoint(model, tiny_config(width=64), tmp_path / "x.safetensors")

@@ -34,6 +34,12 @@ nearest scan points enter the face features as offsets, not through the scan enc
 Loss (paper eq. 3): vertex_loss_weight * mean_v |X'_v - X_v|^2 (both centred, in vertex_unit_m^2: cm) +
 jacobian_loss_weight * mean_t |P_t B_t - J_t(X) B_t|_F^2 (tangent-restricted Jacobians, unitless).
 
+Training (`train_njf`): AdamW, one pair per step, cosine decay of the learning rate, and early stopping: a
+seeded validation_fraction of the pairs is held out and the weights of the epoch with the lowest validation
+loss are returned. Measured on the stand-in pairs of data/demo (benchmarks/bm_njf.py), without it a 3x
+longer training over-fits (100 pairs: eval v2v 1.113 cm at 40 epochs, 1.219 cm at 120); with it the 3x
+training is within 0.2 % of the default (1.121 vs 1.122 cm).
+
 Checkpoints are safetensors files (tensors only) whose metadata holds the format, the config, the topology
 of the template (vertex/face counts and a digest of the faces) and a sha256 over tensors and metadata, so a
 tampered, truncated, wrong-shape or wrong-template checkpoint fails to load with `NJFCheckpointError`.

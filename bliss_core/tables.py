@@ -261,10 +261,13 @@ def read_arrow(path, name_or_schema: str | pa.Schema) -> pa.Table:
     """The table at `path` as a pa.Table with exactly `schema` (empty when the file does not exist)."""
     schema = schema_for(name_or_schema)
     path = Path(path)
-    if not path.exists():
-        return schema.empty_table()
     try:
-        table = pq.read_table(path)
+        # One open file handle: a concurrent atomic replace cannot swap the file between reading its size
+        # and its pages (pq.read_table(path) does both by name).
+        with open(path, "rb") as f:
+            table = pq.read_table(f)
+    except FileNotFoundError:
+        return schema.empty_table()
     except (pa.ArrowException, OSError) as exc:
         raise WorkspaceError(
             f"cannot read table {table_name(schema)!r} from {path}: {exc}; "

@@ -109,6 +109,150 @@ def cmd_scans(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- rounds (Prefect flows)
+
+
+def _prefect_env() -> None:
+    """Before Prefect is imported: no telemetry from the temporary local server (it logs a locked-database
+    traceback otherwise); the anny caches where the template build expects them."""
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    _setup_caches()
+
+
+def _load_config(args):
+    """BlissConfig from --config (JSON or YAML) and the flags that override it; ConfigError when invalid."""
+    from bliss_core.errors import ConfigError
+    from bliss_core.registration import BlissConfig
+
+    data = {}
+    if getattr(args, "config", None):
+        path = Path(args.config)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError(f"cannot read the config file {path}: {exc}") from None
+        try:
+            if path.suffix.lower() in (".yaml", ".yml"):
+                import yaml
+
+                data = yaml.safe_load(text) or {}
+            else:
+                data = json.loads(text)
+        except Exception as exc:  # noqa: BLE001 - any parse error is the user's file
+            raise ConfigError(f"config file {path} is not valid {'YAML' if path.suffix.lower() in ('.yaml', '.yml') else 'JSON'}: {exc}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {path} must hold a mapping of settings")
+    flags = dict(k=args.k, max_workers=args.workers, threshold_ceiling_mm=args.ceiling_mm, rounds=args.rounds)
+    data.update({k: v for k, v in flags.items() if v is not None})
+    if args.pca_only:
+        data["use_njf"] = False
+    if args.njf_epochs is not None:
+        data["njf"] = dict(data.get("njf") or {}, epochs=args.njf_epochs)
+    if args.dask is not None:
+        data["task_runner"] = "dask"
+        data["dask_address"] = args.dask or None
+    return BlissConfig.from_dict(data)
+
+
+def cmd_bootstrap(args) -> int:
+    return cmd_bootstrap_config(args, _load_config(args))  # invalid settings stop here, before Prefect starts
+
+
+def cmd_bootstrap_config(args, cfg) -> int:
+    from bliss_core.workspace import Workspace
+
+    ws = Workspace.open(args.workspace)
+    _prefect_env()
+    from flows import bootstrap
+
+    t = time.perf_counter()
+    result = bootstrap(str(ws.root), rounds=cfg.rounds, config=cfg.to_dict(), template=args.template)
+    _print_rounds(ws)
+    print(f"\n{result['stopped']} ({time.perf_counter() - t:.0f} s). Tables: {ws.tables_dir}; models: "
+          f"{ws.rounds_dir}; reports: {ws.reports_dir}")
+    return 0
+
+
+def _print_rounds(ws) -> None:
+    from bliss_core import tables
+
+    rows = tables.read_table(ws.table_path("rounds"), tables.ROUNDS).sort_values("round")
+    if rows.empty:
+        print("no round yet (run `bliss bootstrap WORKSPACE`)")
+        return
+    cols = ["round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_pca_cm", "v2v_njf_cm", "seconds_total"]
+    print(rows[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+
+
+def cmd_register(args) -> int:
+    from bliss_core.workspace import Workspace
+
+    ws = Workspace.open(args.workspace)
+    _prefect_env()
+    from flows import register_scans
+
+    result = register_scans(str(ws.root), [str(s) for s in args.scans], str(args.out), round=args.round,
+                            units=args.units, up_axis=args.up_axis)
+    print(f"registered {result['n_ok']} of {result['n_ok'] + result['n_failed']} scan(s) with round "
+          f"{result['round']}: meshes in {args.out}, table {result['table']}")
+    return 0 if result["n_failed"] == 0 else 3
+
+
+def cmd_evaluate(args) -> int:
+    from bliss_core.workspace import Workspace
+
+    ws = Workspace.open(args.workspace)
+    _prefect_env()
+    from flows import evaluate
+
+    s = evaluate(str(ws.root), round=args.round)
+    report = ws.reports_dir / f"evaluation-round-{s['round']:03d}.md"
+    print(f"round {s['round']} on {s['n_scans']} held-out scans: v2v {s['mean_v2v_pca_cm']:.3f} cm PCA only, "
+          f"{s['mean_v2v_njf_cm']:.3f} cm PCA + NJF; v2p {s['mean_v2p_pca_cm']:.3f} / {s['mean_v2p_njf_cm']:.3f} cm "
+          f"(report: {report})")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    cfg = _load_config(args)
+    from bliss_core.synth import synthesize_collection
+
+    root = Path(args.workspace) if args.workspace else data_root() / "demo"
+    template, _, _ = _template()
+    print(f"1/2 synthetic collection ({args.preset} preset) in {root}")
+    synthesize_collection(root, template, args.preset, args.seed, progress=not args.quiet)
+    print(f"2/2 BLiSS bootstrap, {cfg.rounds} rounds (progress below; with PREFECT_API_URL set, also in the Prefect UI)")
+    args.workspace = str(root)
+    cmd_bootstrap_config(args, cfg)
+    from bliss_core.workspace import Workspace
+
+    ws = Workspace.open(root)
+    reports = sorted(ws.reports_dir.glob("round-*.md"))
+    print(f"\nresults: tables in {ws.tables_dir} (scores, candidates, registrations, rounds, evaluations); "
+          f"models in {ws.rounds_dir}; reports: {', '.join(str(r) for r in reports) or ws.reports_dir}")
+    print(f"register new scans with: bliss register {ws.root} SCAN... --out DIR")
+    return 0
+
+
+def cmd_status(args) -> int:
+    from bliss_core import tables
+    from bliss_core.registration import plan_round
+    from bliss_core.workspace import Workspace
+
+    ws = Workspace.open(args.workspace)
+    scans = tables.read_table(ws.table_path("scans"), tables.SCANS)
+    regs = tables.read_table(ws.table_path("registrations"), tables.REGISTRATIONS)
+    rounds = tables.read_table(ws.table_path("rounds"), tables.ROUNDS)
+    nxt = int(rounds["round"].max()) + 1 if len(rounds) else 1
+    plan = plan_round(scans, regs, nxt)
+    print(f"workspace {ws.root}: {int((scans.status == 'ok').sum())} scans ok, "
+          f"{int((scans.status != 'ok').sum())} quarantined; registrations: "
+          f"{int((regs.source == 'manual').sum())} manual, {int((regs.source == 'bliss').sum())} accepted by BLiSS; "
+          f"{len(plan.pending)} scans pending")
+    _print_rounds(ws)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="bliss",
@@ -158,6 +302,72 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("scans", help="summarize a workspace's scans table")
     c.add_argument("workspace")
     c.set_defaults(func=cmd_scans)
+
+    def config_flags(q):
+        q.add_argument("--config", help="settings file (JSON or YAML) of a BlissConfig: k, fit, njf, use_njf, "
+                                        "threshold_ceiling_mm, max_workers, ...; flags below override it")
+        q.add_argument("--k", type=int, help="PCA components (default 11)")
+        q.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
+        q.add_argument("--ceiling-mm", type=float, help="absolute cap of the acceptance threshold, mm (default 20)")
+        q.add_argument("--njf-epochs", type=int, help="training epochs of the deformation model per round")
+        q.add_argument("--pca-only", action="store_true", help="no deformation model (X' = X0)")
+        q.add_argument("--dask", nargs="?", const="", metavar="ADDRESS",
+                       help="run the per-scan tasks on Dask: a LocalCluster, or the scheduler at ADDRESS")
+        q.add_argument("--template", help="template .npz (default: anny-7k under the data root)")
+
+    for name in ("bootstrap", "run"):
+        r = sub.add_parser(name, help="run BLiSS rounds on a workspace (Prefect flow; resumes where it stopped)"
+                           if name == "bootstrap" else "same as bootstrap",
+                           description="Run BLiSS rounds (PCA rebuild, NJF retrain, register, score, threshold, "
+                                       "accept) until the workspace has --rounds rounds, nothing is pending, or a "
+                                       "round accepts nothing. Completed rounds are kept; an interrupted round is "
+                                       "finished, reusing what it computed. Results: WORKSPACE/tables (scores, "
+                                       "candidates, registrations, rounds, evaluations), WORKSPACE/rounds/NNN (models), "
+                                       "WORKSPACE/reports; progress and artifacts in the Prefect UI when "
+                                       "PREFECT_API_URL points at a server.")
+        r.add_argument("workspace")
+        r.add_argument("--rounds", type=int, help="total rounds the workspace should have (default 3)")
+        config_flags(r)
+        r.set_defaults(func=cmd_bootstrap)
+
+    rg = sub.add_parser("register", help="register scan files with a trained round's model: canonical and posed "
+                                         "PLY per scan plus registrations.parquet",
+                        description="Register scan files (PLY, OBJ, STL, OFF, XYZ, PTS, NPZ; metres or millimetres) "
+                                    "with the latest (or --round) completed round's model. Writes "
+                                    "DIR/<stem>.canonical.ply and DIR/<stem>.posed.ply (template topology and vertex "
+                                    "order; the posed one overlays the scan in its own frame, in metres) and "
+                                    "DIR/registrations.parquet (betas, pose, Chamfer, status and reason per scan). "
+                                    "Exit status 3 when some scan could not be registered.")
+    rg.add_argument("workspace")
+    rg.add_argument("scans", nargs="+", help="scan files")
+    rg.add_argument("--out", required=True, help="output folder DIR")
+    rg.add_argument("--round", type=int, help="round whose model to use (default: the latest completed)")
+    rg.add_argument("--units", choices=["m", "mm"], help="override unit detection")
+    rg.add_argument("--up-axis", choices=["y", "z"], help="override up-axis detection")
+    rg.set_defaults(func=cmd_register)
+
+    ev = sub.add_parser("evaluate", help="v2v / v2p of PCA only and PCA + NJF on the held-out eval split")
+    ev.add_argument("workspace")
+    ev.add_argument("--round", type=int, help="round to evaluate (default: the latest completed)")
+    ev.set_defaults(func=cmd_evaluate)
+
+    dm = sub.add_parser("demo", help="synthesize the small preset into data/demo, run the bootstrap, print where "
+                                     "the results and reports are",
+                        description="The whole pipeline on a synthetic collection: build the template if needed, "
+                                    "synthesize a collection (resumable), run BLiSS rounds with the embedded Prefect "
+                                    "default (no server to start), and print the rounds table and where the "
+                                    "tables, models and reports are. Rerunning resumes where it stopped.")
+    dm.add_argument("--workspace", help="where (default: DATA_ROOT/demo)")
+    dm.add_argument("--preset", choices=["tiny", "small", "paper"], default="small")
+    dm.add_argument("--seed", type=int, default=0)
+    dm.add_argument("--rounds", type=int, help="total rounds (default 3)")
+    dm.add_argument("--quiet", action="store_true", help="no progress bar while synthesizing")
+    config_flags(dm)
+    dm.set_defaults(func=cmd_demo)
+
+    st = sub.add_parser("status", help="rounds, counts and the latest figures of a workspace")
+    st.add_argument("workspace")
+    st.set_defaults(func=cmd_status)
     return p
 
 

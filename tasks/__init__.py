@@ -1,0 +1,24 @@
+"""Prefect tasks of the BLiSS pipeline: thin wrappers over bliss_core that take and return ids, paths and
+small records (arrays stay in files and tables).
+
+Per scan (`tasks.scans`): prepare_pair, register_scan, score_scan, prune_scan, evaluate_scan, register_file.
+Per round (`tasks.rounds`): start_round, rebuild_pca, retrain_njf, compute_threshold, commit_round.
+Unit-test a task's logic with `task.fn(...)`.
+"""
+
+from tasks.rounds import commit_round, compute_threshold, rebuild_pca, retrain_njf, start_round
+from tasks.scans import evaluate_scan, prepare_pair, prune_scan, register_file, register_scan, score_scan
+
+__all__ = [
+    "commit_round",
+    "compute_threshold",
+    "evaluate_scan",
+    "prepare_pair",
+    "prune_scan",
+    "rebuild_pca",
+    "register_file",
+    "register_scan",
+    "retrain_njf",
+    "score_scan",
+    "start_round",
+]

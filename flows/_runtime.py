@@ -1,0 +1,162 @@
+"""What the flows share: the template, the task runner, the rounds of a workspace, artifacts and reports."""
+
+from __future__ import annotations
+
+import base64
+import math
+import os
+import re
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bliss_core import tables
+from bliss_core.errors import WorkspaceError
+from bliss_core.registration import BlissConfig, RoundPaths, default_data_root, read_json
+from bliss_core.workspace import Workspace
+
+
+def resolve_template(template: str | None) -> str:
+    """Path of the template file: `template`, or the default anny-7k under the data root (built on first use)."""
+    if template:
+        path = Path(template)
+        if not path.is_file():
+            raise WorkspaceError(f"template file {path} does not exist; build it with `bliss template build` "
+                                 "or pass the path of a template .npz")
+        return str(path.resolve())
+    from bliss_core.template_build import template_path
+
+    path = template_path(default_data_root())
+    if not path.is_file():
+        from bliss_core.anny_body import default_cache_dirs
+        from bliss_core.template_build import ensure_template
+
+        default_cache_dirs(default_data_root() / "cache")
+        ensure_template(default_data_root())
+    return str(path.resolve())
+
+
+def make_task_runner(cfg: BlissConfig):
+    """A bounded thread pool (cfg.workers threads), a process pool (cfg.workers processes), or a Dask runner
+    (prefect-dask) on a LocalCluster of cfg.workers single-threaded worker processes or on the scheduler at
+    cfg.dask_address."""
+    if cfg.task_runner == "dask":
+        try:
+            from prefect_dask import DaskTaskRunner
+        except ImportError:  # pragma: no cover - prefect-dask is a dependency
+            from bliss_core.errors import ConfigError
+
+            raise ConfigError("task_runner 'dask' needs the prefect-dask package (pip install prefect-dask)") from None
+        if cfg.dask_address:
+            return DaskTaskRunner(address=cfg.dask_address)
+        return DaskTaskRunner(cluster_kwargs=local_cluster_kwargs(cfg))
+    if cfg.task_runner == "processes":
+        from prefect.task_runners import ProcessPoolTaskRunner
+
+        return ProcessPoolTaskRunner(max_workers=cfg.workers)
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    return ThreadPoolTaskRunner(max_workers=cfg.workers)
+
+
+def current_api_url() -> str | None:
+    """The Prefect API this process talks to: PREFECT_API_URL, or the temporary local server's URL."""
+    from prefect.settings import PREFECT_API_URL
+
+    url = PREFECT_API_URL.value()
+    if url:
+        return url
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = SubprocessASGIServer()
+    return server.api_url if server.running else None
+
+
+def local_cluster_kwargs(cfg: BlissConfig) -> dict:
+    """A Dask LocalCluster of cfg.workers single-threaded processes whose tasks report to this process's
+    Prefect API (without it each worker would start a temporary server of its own)."""
+    import logging
+
+    env = {"OMP_NUM_THREADS": str(cfg.torch_threads), "OPENBLAS_NUM_THREADS": str(cfg.torch_threads)}
+    url = current_api_url()
+    if url:
+        env["PREFECT_API_URL"] = url
+    return dict(n_workers=cfg.workers, threads_per_worker=1, processes=True, dashboard_address=None, env=env,
+                silence_logs=logging.ERROR)
+
+
+def completed_rounds(ws: Workspace) -> list[int]:
+    """Round numbers with a `rounds` row and a round.json marked complete, ascending."""
+    rows = tables.read_table(ws.table_path("rounds"), tables.ROUNDS)
+    done = []
+    for r in sorted(int(x) for x in rows["round"]):
+        info = read_json(RoundPaths(ws.rounds_dir, r).info)
+        if info and info.get("status") == "complete":
+            done.append(r)
+    return done
+
+
+def latest_round(ws: Workspace, number: int | None = None) -> int:
+    """`number` if it is a completed round, else the latest completed round; WorkspaceError when none."""
+    done = completed_rounds(ws)
+    if number is not None:
+        if number not in done:
+            raise WorkspaceError(f"round {number} of {ws.root} is not complete (completed rounds: "
+                                 f"{done or 'none'}); run `bliss bootstrap` first")
+        return number
+    if not done:
+        raise WorkspaceError(f"{ws.root} has no completed round yet, so there is no trained model; "
+                             "run `bliss bootstrap WORKSPACE` first")
+    return done[-1]
+
+
+def artifact_key(ws: Workspace, *parts) -> str:
+    """A Prefect artifact key (lowercase letters, digits, dashes) naming the workspace and the artifact."""
+    slug = re.sub(r"[^a-z0-9]+", "-", ws.root.name.lower()).strip("-") or "workspace"
+    return "-".join([slug, *(re.sub(r"[^a-z0-9]+", "-", str(p).lower()).strip("-") for p in parts)])
+
+
+def plain(value):
+    """numpy scalars and NaN -> plain Python numbers / None (what artifacts and JSON take)."""
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def png_data_url(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode()
+
+
+class Progress:
+    """A Prefect progress artifact updated as work items finish (at most every `interval` seconds)."""
+
+    def __init__(self, key: str, total: int, description: str, interval: float = 1.0):
+        from prefect.artifacts import create_progress_artifact
+
+        self.total, self.done, self.interval, self.description = max(total, 1), 0, interval, description
+        self._last = 0.0
+        self._lock = threading.Lock()
+        self.id = create_progress_artifact(progress=0.0, key=key, description=description)
+
+    def step(self, n: int = 1) -> None:
+        from prefect.artifacts import update_progress_artifact
+
+        with self._lock:
+            self.done += n
+            now = time.monotonic()
+            if self.done >= self.total or now - self._last >= self.interval:
+                self._last = now
+                update_progress_artifact(self.id, progress=100.0 * self.done / self.total,
+                                         description=f"{self.description}: {self.done} of {self.total}")
+
+
+def cpu_count() -> int:
+    return os.cpu_count() or 1

@@ -1,0 +1,194 @@
+"""One BLiSS round as a Prefect flow (paper Algorithm 1, DESIGN.md section 1 steps 1-4).
+
+1. B_PCA = PCA(R_PCA)                                    rebuild_pca
+2. for (X, S_X) in R_DEFORM: X0 = g(S_X); train f        prepare_pair (per scan), retrain_njf
+3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)     register_scan -> score_scan (per scan)
+   (and, where ground truth exists, the eval split)      evaluate_scan (per scan)
+4. th = min(D) + std(D) (capped); accept D < th          compute_threshold, prune_scan (per scan)
+   -> scores, candidates, registrations, rounds tables   commit_round
+
+Per-scan tasks run on the flow's task runner (a bounded thread pool by default). Every result is keyed by
+the scan's sha256 and the round's model version, so a rerun of an interrupted round redoes only what is
+missing and ends with the same tables.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from prefect import flow, unmapped
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from prefect.futures import as_completed
+from prefect.logging import get_run_logger
+from prefect.task_runners import ThreadPoolTaskRunner
+
+from bliss_core import tables
+from bliss_core.errors import BlissError
+from bliss_core.registration import EVALUATIONS, BlissConfig, render_histogram_png
+from flows._runtime import Progress, artifact_key, cpu_count, plain, png_data_url, resolve_template
+from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
+                   register_scan, retrain_njf, score_scan, start_round)
+from tasks._common import open_workspace
+
+
+class RoundFailed(BlissError, RuntimeError):
+    """Some per-scan tasks of a round crashed; the round is left incomplete (rerun it to retry them)."""
+
+
+@flow(name="round", flow_run_name="round-{number}", task_runner=ThreadPoolTaskRunner(max_workers=cpu_count()))
+def round_flow(workspace: str, number: int, config: dict | None = None, template: str | None = None) -> dict:
+    """Run (or finish) round `number` of the workspace; returns its `rounds` row.
+
+    config: BlissConfig settings as a dict (missing ones take their defaults); template: path of the
+    template .npz (default: anny-7k under the data root).
+    """
+    t_start = time.perf_counter()
+    cfg = BlissConfig.coerce(config)  # bad settings fail here, before any work
+    log = get_run_logger()
+    ws = open_workspace(workspace)
+    workspace = str(ws.root)
+    plan = start_round(workspace, number, cfg.to_dict(), resolve_template(template))
+    timings = {}
+
+    # 1. the shape space
+    t = time.perf_counter()
+    rebuild_pca(workspace, number, plan["r_pca"])
+    timings["pca"] = time.perf_counter() - t
+
+    # 2. the deformation model, trained on R_DEFORM
+    t = time.perf_counter()
+    pairs = []
+    if cfg.use_njf:
+        log.info(f"round {number}: fitting the shape space to the {len(plan['r_deform'])} training scans")
+        futures = prepare_pair.map(unmapped(workspace), unmapped(number), plan["r_deform"])
+        pairs = _results(futures)
+    model = retrain_njf(workspace, number, pairs)
+    timings["deform"] = time.perf_counter() - t
+
+    # 3. register every pending scan (and the eval split), scoring each as soon as it is registered
+    t = time.perf_counter()
+    evals = plan["eval"] if cfg.evaluate_rounds else []
+    log.info(f"round {number}: registering {len(plan['pending'])} scans with model {model['model_version']}"
+             + (f", and {len(evals)} held-out scans for evaluation" if evals else ""))
+    progress = Progress(artifact_key(ws, "round", number, "progress"), len(plan["pending"]) + len(evals),
+                        f"round {number}: scans registered")
+    registered = register_scan.map(unmapped(workspace), unmapped(number), plan["pending"])
+    scored = score_scan.map(unmapped(workspace), unmapped(number), registered)
+    evaluated = evaluate_scan.map(unmapped(workspace), unmapped(number), evals) if evals else []
+    crashed = []
+    for future in as_completed([*registered, *evaluated]):  # progress as scans finish registering
+        future.wait()  # sets the final state (future.state alone would ask the API, which lags)
+        if not future.state.is_completed():
+            crashed.append(_describe(future))
+        progress.step()
+    scores, more = _collect(scored)
+    eval_rows, more_eval = _collect(evaluated)
+    crashed = sorted(set(crashed + more + more_eval))
+    timings["register"] = time.perf_counter() - t
+    if crashed:
+        raise RoundFailed(f"round {number}: {len(crashed)} per-scan task(s) crashed, the round is left incomplete "
+                          f"(rerun to retry them; finished scans are kept): {crashed[:3]}")
+    failed = [s["scan_id"] for s in scores if s["status"] != "ok"]
+    if failed:
+        log.warning(f"round {number}: {len(failed)} scan(s) could not be registered and stay pending: {failed[:10]}")
+
+    # 4. threshold, prune, commit
+    scores.sort(key=lambda s: s["scan_id"])
+    th = compute_threshold(scores, cfg.threshold_ceiling_mm)
+    decisions = _results(prune_scan.map(scores, unmapped(th["threshold_mm"])))
+    timings["total"] = time.perf_counter() - t_start
+    row = commit_round(workspace, number, plan, decisions, th, timings)
+    _publish(ws, number, row, th, scores, eval_rows, model)
+    return plain(row)
+
+
+def _results(futures) -> list:
+    """Results of futures; a crashed task fails the flow with its own error (which names the scan)."""
+    return [f.result() for f in futures]
+
+
+def _describe(future) -> str:
+    state = future.state
+    return f"{state.name} task run {future.task_run_id}: {state.message}"
+
+
+def _collect(futures) -> tuple[list, list[str]]:
+    """(results of the completed futures, descriptions of the others), waiting for all of them."""
+    results, crashed = [], []
+    for f in futures:
+        f.wait()
+        if f.state.is_completed():
+            results.append(f.result())
+        else:
+            crashed.append(_describe(f))
+    return results, crashed
+
+
+def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], eval_rows: list[dict], model: dict):
+    """The round's artifacts (figures table, markdown summary with histograms) and reports/round-NNN.md."""
+    figures = [
+        ("R_PCA size (registrations in the shape space)", row["n_pca"]),
+        ("R_DEFORM size (training pairs of the deformation model)", row["n_deform"]),
+        ("pending scans at the start of the round", row["n_pending"]),
+        ("scans scored", len(scores)),
+        ("acceptance threshold (mm)", th["threshold_mm"]),
+        ("best score (mm)", th["min_mm"]),
+        ("spread of the scores, std (mm)", th["std_mm"]),
+        ("threshold capped by the ceiling", th["capped"]),
+        ("scans accepted into R_PCA", row["n_accepted"]),
+        ("held-out v2v, PCA only (cm)", row["v2v_pca_cm"]),
+        ("held-out v2v, PCA + NJF (cm)", row["v2v_njf_cm"]),
+        ("seconds: shape space", row["seconds_pca"]),
+        ("seconds: deformation model (pairs + training)", row["seconds_deform"]),
+        ("seconds: registering and scoring", row["seconds_register"]),
+        ("seconds: whole round", row["seconds_total"]),
+    ]
+    create_table_artifact(table=[plain({"figure": f, "value": v}) for f, v in figures],
+                          key=artifact_key(ws, "round", number, "figures"),
+                          description=f"BLiSS round {number} of {ws.root}: figures")
+    history = tables.read_table(ws.table_path("rounds"), tables.ROUNDS).sort_values("round")
+    create_table_artifact(
+        table=[plain(r) for r in history.to_dict("records")], key=artifact_key(ws, "rounds"),
+        description=f"BLiSS rounds of {ws.root}: |R_PCA|, pending, threshold, accepted, eval v2v, seconds")
+
+    evals = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
+    evals = evals[(evals["round"] == number) & (evals["model_version"] == model["model_version"])]
+    images = []
+    if len(evals):
+        png = render_histogram_png({"PCA only": evals["v2v_pca_cm"], "PCA + NJF": evals["v2v_njf_cm"]},
+                                   xlabel="v2v (cm)", title=f"round {number}: held-out v2v error")
+        (ws.reports_dir / f"round-{number:03d}-v2v.png").write_bytes(png)
+        images.append(("held-out v2v", png))
+    chamfers = [s["chamfer_mm"] for s in scores]
+    png = render_histogram_png({"candidates": chamfers}, xlabel="Chamfer to the scan (mm)",
+                               title=f"round {number}: scores of the pending scans", vline=th["threshold_mm"],
+                               vline_label=f"threshold {th['threshold_mm']:.2f} mm")
+    (ws.reports_dir / f"round-{number:03d}-scores.png").write_bytes(png)
+    images.append(("scores and threshold", png))
+
+    def fmt(v, unit):
+        return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f} {unit}"
+
+    cap = f" (capped at the ceiling of {th['ceiling_mm']:g} mm)" if th.get("capped") else ""
+    lines = [
+        f"# BLiSS round {number}",
+        "",
+        f"- shape space built from **{row['n_pca']}** registrations; deformation model from {row['n_deform']} pairs",
+        f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
+        f"- threshold: **{fmt(th['threshold_mm'], 'mm')}** = best {fmt(th['min_mm'], 'mm')} + spread "
+        f"{fmt(th['std_mm'], 'mm')}{cap}",
+        f"- held-out v2v: PCA only {fmt(row['v2v_pca_cm'], 'cm')}, PCA + NJF {fmt(row['v2v_njf_cm'], 'cm')}"
+        + (f" over {len(evals)} scans" if len(evals) else ""),
+        f"- model version `{model['model_version']}`",
+        f"- seconds: PCA {row['seconds_pca']:.1f}, deformation {row['seconds_deform']:.1f}, registering "
+        f"{row['seconds_register']:.1f}, total {row['seconds_total']:.1f}",
+        "",
+    ]
+    body = "\n".join(lines)
+    files = "\n".join(f"![{name}](round-{number:03d}-{'v2v' if 'v2v' in name else 'scores'}.png)"
+                      for name, _ in images)
+    (ws.reports_dir / f"round-{number:03d}.md").write_text(body + "\n" + files + "\n")
+    create_markdown_artifact(
+        markdown=body + "\n" + "\n\n".join(f"![{name}]({png_data_url(png)})" for name, png in images),
+        key=artifact_key(ws, "round", number, "summary"), description=f"BLiSS round {number} of {ws.root}")

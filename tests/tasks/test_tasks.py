@@ -1,0 +1,186 @@
+"""Each task's logic through `task.fn(...)` on a copy of the tiny workspace (no Prefect server)."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from bliss_core import tables
+from bliss_core.errors import ConfigError
+from bliss_core.registration import EVALUATIONS, REGISTER_OUTPUT, BlissConfig, RoundPaths, load_candidate
+from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
+                   register_file, register_scan, retrain_njf, score_scan, start_round)
+from tests.tasks.conftest import SMALL_NJF, copy_workspace
+
+PCA_ONLY = BlissConfig(k=8, use_njf=False, max_workers=1).to_dict()
+
+
+def _table(ws, name, schema=None):
+    return tables.read_table(ws / "tables" / f"{name}.parquet", schema or name)
+
+
+@pytest.fixture(scope="module")
+def pca_round(tiny_workspace, tmp_path_factory, template_file):
+    """Round 1 of a copy of the tiny workspace, PCA only, two pending scans registered, then committed."""
+    ws = copy_workspace(tiny_workspace[0], tmp_path_factory.mktemp("tasks") / "ws")
+    manual_before = _table(ws, "registrations")
+    plan = start_round.fn(str(ws), 1, PCA_ONLY, template_file)
+    plan["pending"] = plan["pending"][:2]  # keep the test short: two scans are enough
+    pca = rebuild_pca.fn(str(ws), 1, plan["r_pca"])
+    model = retrain_njf.fn(str(ws), 1, [])
+    regs = [register_scan.fn(str(ws), 1, s) for s in plan["pending"]]
+    scores = [score_scan.fn(str(ws), 1, r) for r in regs]
+    th = compute_threshold.fn(scores, 20.0)
+    decisions = [prune_scan.fn(s, th["threshold_mm"]) for s in scores]
+    row = commit_round.fn(str(ws), 1, plan, decisions, th, {"total": 1.0})
+    return dict(ws=ws, plan=plan, pca=pca, model=model, regs=regs, scores=scores, th=th, decisions=decisions,
+                row=row, manual_before=manual_before)
+
+
+def test_start_round_plans_the_sets_and_records_the_config(pca_round):
+    plan, ws = pca_round["plan"], pca_round["ws"]
+    assert len(plan["r_pca"]) == 12 and len(plan["r_deform"]) == 4 and len(plan["eval"]) == 4
+    info = RoundPaths(ws / "rounds", 1).info.read_text()
+    assert BlissConfig.from_dict(PCA_ONLY).digest() in info and '"status": "complete"' in info
+
+
+def test_start_round_refuses_a_k_the_registrations_cannot_support(tiny_workspace, tmp_path, template_file):
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    with pytest.raises(ConfigError, match="k = 12"):
+        start_round.fn(str(ws), 1, dict(PCA_ONLY, k=12), template_file)
+    assert not (ws / "rounds" / "001").exists()  # refused before any work
+
+
+def test_start_round_needs_deformation_pairs_for_njf(tiny_workspace, tmp_path, template_file):
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    regs = _table(ws, "registrations")
+    scans = _table(ws, "scans")
+    deform = set(scans.scan_id[scans.split == "registered_deform"])
+    tables.write_table("registrations", regs[~regs.scan_id.isin(deform)], ws / "tables" / "registrations.parquet")
+    with pytest.raises(ConfigError, match="registered_deform"):
+        start_round.fn(str(ws), 1, dict(PCA_ONLY, use_njf=True), template_file)
+
+
+def test_rebuild_pca_saves_a_versioned_space_and_reuses_it(pca_round):
+    from bliss_core.shape_space import load_shape_space
+
+    pca, ws = pca_round["pca"], pca_round["ws"]
+    space = load_shape_space(pca["path"])
+    assert space.version == pca["version"] and space.n_components == 8 and space.n_train == 12
+    again = rebuild_pca.fn(str(ws), 1, pca_round["plan"]["r_pca"])
+    assert again["reused"] and again["version"] == pca["version"]
+
+
+def test_register_scan_stores_the_candidate_and_reuses_it(pca_round):
+    ws = pca_round["ws"]
+    reg = pca_round["regs"][0]
+    assert reg["status"] == "ok" and not reg["reused"]
+    meta, arrays = load_candidate(reg["path"])
+    assert arrays["verts"].shape == arrays["x0"].shape == (len(arrays["posed"]), 3)
+    np.testing.assert_array_equal(arrays["verts"], arrays["x0"])  # PCA only: X' = X0
+    assert meta["model_version"] == pca_round["model"]["model_version"]
+    again = register_scan.fn(str(ws), 1, reg["scan_id"])
+    assert again["reused"] and again["path"] == reg["path"]
+
+
+def test_score_scan_writes_a_finite_score_row(pca_round):
+    scores = _table(pca_round["ws"], "scores")
+    assert len(scores) == 2 and scores["chamfer_mm"].between(1, 40).all()
+    for s in pca_round["scores"]:
+        row = scores[scores.scan_id == s["scan_id"]].iloc[0]
+        assert row.chamfer_mm == pytest.approx(s["chamfer_mm"]) and row.model_version == pca_round["model"]["model_version"]
+
+
+def test_a_scan_whose_file_changed_fails_with_its_reason(pca_round, tmp_path):
+    ws = copy_workspace(pca_round["ws"], tmp_path / "ws")
+    scan_id = pca_round["plan"]["pending"][1]
+    (ws / "scans" / f"{scan_id}.ply").write_bytes(b"garbage")
+    (ws / "rounds" / "001" / "candidates" / f"{scan_id}.npz").unlink()
+    reg = register_scan.fn(str(ws), 1, scan_id)
+    assert reg["status"] == "failed" and reg["reason"]
+    score = score_scan.fn(str(ws), 1, reg)
+    assert math.isnan(score["chamfer_mm"])
+    assert not prune_scan.fn(score, 100.0)["accepted"]
+
+
+def test_threshold_and_prune(pca_round):
+    th, scores, decisions = pca_round["th"], pca_round["scores"], pca_round["decisions"]
+    d = [s["chamfer_mm"] for s in scores]
+    assert th["threshold_mm"] == pytest.approx(min(min(d) + np.std(d), 20.0))
+    assert [x["accepted"] for x in decisions] == [v < th["threshold_mm"] for v in d]
+
+
+def test_commit_adds_accepted_candidates_and_never_touches_manual_rows(pca_round):
+    ws, before = pca_round["ws"], pca_round["manual_before"]
+    regs = _table(ws, "registrations")
+    manual = regs[regs.source == "manual"].reset_index(drop=True)
+    assert manual.scan_id.tolist() == before.scan_id.tolist()
+    for a, b in zip(manual.verts, before.verts):
+        np.testing.assert_array_equal(a, b)
+    accepted = {d["scan_id"] for d in pca_round["decisions"] if d["accepted"]}
+    bliss = regs[regs.source == "bliss"]
+    assert set(bliss.scan_id) == accepted and (bliss["round"] == 1).all()
+    cands = _table(ws, "candidates").set_index("scan_id")
+    for row in bliss.itertuples():
+        np.testing.assert_array_equal(row.verts, cands.loc[row.scan_id, "verts"])
+    scores = _table(ws, "scores").set_index("scan_id")
+    assert (scores.threshold_mm == pca_round["th"]["threshold_mm"]).all()
+    assert set(scores.index[scores.accepted]) == accepted
+    rounds = _table(ws, "rounds")
+    assert rounds["round"].tolist() == [1] and rounds.n_accepted.iloc[0] == len(accepted)
+
+
+def test_commit_is_idempotent(pca_round):
+    ws = pca_round["ws"]
+    before = {n: _table(ws, n) for n in ("scores", "candidates", "registrations", "rounds")}
+    p = pca_round
+    commit_round.fn(str(ws), 1, p["plan"], p["decisions"], p["th"], {"total": 1.0})
+    for name, df in before.items():
+        after = _table(ws, name)
+        assert after.drop(columns=["verts", "pose", "betas"], errors="ignore").equals(
+            df.drop(columns=["verts", "pose", "betas"], errors="ignore")), name
+        assert len(after) == len(df)
+
+
+def test_evaluate_scan_compares_with_the_truth(pca_round):
+    ws = pca_round["ws"]
+    row = evaluate_scan.fn(str(ws), 1, pca_round["plan"]["eval"][0])
+    assert row["status"] == "ok" and 0 < row["v2v_pca_cm"] < 20 and row["v2v_njf_cm"] == row["v2v_pca_cm"]
+    assert 0 < row["v2p_pca_cm"] <= row["v2v_pca_cm"]
+    assert len(tables.read_table(ws / "tables" / "evaluations.parquet", EVALUATIONS)) == 1
+    assert evaluate_scan.fn(str(ws), 1, pca_round["plan"]["eval"][0])["reused"]
+
+
+def test_register_file_writes_meshes_in_template_order_and_reports_bad_files(pca_round, tmp_path, template):
+    ws = pca_round["ws"]
+    scan = ws / "scans" / f"{pca_round['plan']['pending'][0]}.ply"
+    row = register_file.fn(str(ws), 1, str(scan), str(tmp_path), "body")
+    assert row["status"] == "ok" and len(row["betas"]) == 8
+    canonical = trimesh.load(tmp_path / "body.canonical.ply", process=False)
+    posed = trimesh.load(tmp_path / "body.posed.ply", process=False)
+    np.testing.assert_array_equal(canonical.faces, template.faces)
+    assert len(posed.vertices) == template.n_verts
+    bad = tmp_path / "broken.ply"
+    bad.write_bytes(b"ply\nnot really")
+    row_bad = register_file.fn(str(ws), 1, str(bad), str(tmp_path), "broken")
+    assert row_bad["status"] == "failed" and row_bad["reason"] == "unreadable"
+    tables.to_arrow(REGISTER_OUTPUT, [row, row_bad])  # both rows fit the output schema
+
+
+def test_prepare_pair_and_retrain_njf(tiny_workspace, tmp_path, template_file):
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF)).to_dict()
+    plan = start_round.fn(str(ws), 1, cfg, template_file)
+    rebuild_pca.fn(str(ws), 1, plan["r_pca"])
+    pairs = [prepare_pair.fn(str(ws), 1, s) for s in plan["r_deform"][:2]]
+    assert all(p["status"] == "ok" and not p["reused"] for p in pairs)
+    assert prepare_pair.fn(str(ws), 1, plan["r_deform"][0])["reused"]
+    model = retrain_njf.fn(str(ws), 1, pairs)
+    assert model["njf_version"] and not model["reused"] and (ws / "rounds" / "001" / "njf.safetensors").is_file()
+    assert model["model_version"].startswith("pca-") and "njf-none" not in model["model_version"]
+    again = retrain_njf.fn(str(ws), 1, pairs)
+    assert again["reused"] and again["model_version"] == model["model_version"]
+    reg = register_scan.fn(str(ws), 1, plan["pending"][0])
+    _, arrays = load_candidate(reg["path"])
+    assert not np.array_equal(arrays["verts"], arrays["x0"])  # X' = f(X0, S), not X0

@@ -12,6 +12,7 @@ import tempfile
 os.environ["PREFECT_HOME"] = os.environ.setdefault("BLISS_TEST_PREFECT_HOME", tempfile.mkdtemp(prefix="bliss-prefect-"))
 os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
 
+import numpy as np
 import pytest  # noqa: E402
 
 TEST_CONFIG = dict(k=8, max_workers=2,
@@ -70,8 +71,18 @@ def read_tables(ws, names=("scores", "candidates", "registrations", "rounds", "e
     return out
 
 
-def assert_same_tables(a: dict, b: dict):
+def assert_same_tables(a: dict, b: dict, rtol: float = 0.0):
+    """Tables equal exactly, or with float values (and vertex/pose/beta lists) equal to `rtol`."""
     for name in a:
         assert a[name].columns.tolist() == b[name].columns.tolist(), name
         assert len(a[name]) == len(b[name]), f"{name}: {len(a[name])} vs {len(b[name])} rows"
-        assert a[name].equals(b[name]), f"table {name} differs:\n{a[name].compare(b[name])}"
+        if rtol == 0.0:
+            assert a[name].equals(b[name]), f"table {name} differs:\n{a[name].compare(b[name])}"
+            continue
+        for col in a[name].columns:
+            x, y = a[name][col], b[name][col]
+            if x.dtype.kind == "f" or col in ("verts", "pose", "betas"):
+                np.testing.assert_allclose(np.array(x.tolist(), dtype=float), np.array(y.tolist(), dtype=float),
+                                           rtol=rtol, atol=1e-9, err_msg=f"{name}.{col}")
+            else:
+                assert x.equals(y), f"{name}.{col} differs:\n{x.compare(y)}"

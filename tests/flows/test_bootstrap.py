@@ -221,7 +221,9 @@ def test_dask_runner_gives_the_same_tables_as_the_thread_pool(bootstrapped, tiny
 
     ws = copy_workspace(tiny_workspace[0], tmp_path / "dask")
     bootstrap(str(ws), rounds=1, config=dict(TEST_CONFIG, task_runner="dask"))
-    assert_same_tables(read_tables(ws), _round(read_tables(bootstrapped[0]), 1))
+    # Dask runs the tasks in worker processes, whose BLAS and torch kernels may sum in another order:
+    # values agree to round-off (seen: 1e-7 relative in an eval v2v), every decision and count exactly.
+    assert_same_tables(read_tables(ws), _round(read_tables(bootstrapped[0]), 1), rtol=1e-5)
 
 
 def test_bliss_demo_and_status(tiny_workspace, tmp_path, api_url):

@@ -182,16 +182,12 @@ class SynthGenerator:
 
 def save_truth(path: Path, body: SynthBody) -> None:
     """Ground truth of one scan, written atomically."""
-    import os
-    import tempfile
+    from bliss_core.tables import atomic_open
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".npz")
-    with os.fdopen(fd, "wb") as f:
+    with atomic_open(path) as f:
         np.savez(f, canonical_verts=body.canonical_verts.astype(np.float32),
                  posed_verts=body.posed_verts.astype(np.float32), pose=body.pose.astype(np.float64),
                  phenotypes=body.phenotypes, local_changes=body.local_changes, split=np.array(body.split))
-    os.replace(tmp, path)
 
 
 def load_truth(path: Path) -> dict[str, np.ndarray]:

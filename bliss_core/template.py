@@ -9,8 +9,6 @@ Shapes: V vertices, F faces, J joints, A = 13,718 Anny vertices.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,14 +88,13 @@ def template_arrays(t: Template) -> dict[str, np.ndarray]:
 
 def save_template(t: Template, path: Path, manifest: dict) -> None:
     """Write `path` (.npz) and `path.parent/manifest.json` atomically (temp file, then rename)."""
+    from bliss_core.tables import atomic_open  # not at module level: loading a template stays light
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for target, write in ((path, lambda f: np.savez_compressed(f, **template_arrays(t))),
-                          (path.parent / "manifest.json", lambda f: f.write(json.dumps(manifest, indent=2).encode()))):
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, target)
+    with atomic_open(path) as f:
+        np.savez_compressed(f, **template_arrays(t))
+    with atomic_open(path.parent / "manifest.json") as f:
+        f.write(json.dumps(manifest, indent=2).encode())
 
 
 def load_template(path: Path) -> Template:

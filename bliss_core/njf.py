@@ -53,9 +53,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
-import os
 import statistics
-import tempfile
 import time
 import weakref
 from dataclasses import dataclass
@@ -660,7 +658,6 @@ def _content_hash(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) ->
 def save_checkpoint(model: NJFModel, config: NJFConfig, path) -> Path:
     """Write the model's weights and buffers, its config and template digest to `path` (safetensors),
     atomically. `config` must describe the model's network (normally model.config). Returns path."""
-    from safetensors.torch import save_file
 
     if not isinstance(model, NJFModel):
         raise ConfigError(f"model must be an NJFModel, got {type(model).__name__}.")
@@ -672,17 +669,13 @@ def save_checkpoint(model: NJFModel, config: NJFConfig, path) -> Path:
     metadata = {"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION), "config": config.to_json(),
                 "topology": model.topology, "face_features": str(FACE_FEATURES)}
     metadata["content_sha256"] = _content_hash(tensors, metadata)
+    from safetensors.torch import save
+
+    from bliss_core.tables import atomic_open
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path) as f:
+        f.write(save(tensors, metadata=metadata))
     return path
 
 

@@ -30,10 +30,7 @@ Dimension letters: N training registrations, V vertices, D = 3V, K components, B
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -324,27 +321,21 @@ def save_shape_space(space: ShapeSpace, path) -> Path:
     """Write `space` to `path` (.npz, uncompressed, float64), atomically (temp file + rename). Returns path."""
     if not isinstance(space, ShapeSpace):
         raise ConfigError(f"space must be a ShapeSpace, got {type(space).__name__}.")
+    from bliss_core.tables import atomic_open
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(
-                fh,
-                format=np.array(FORMAT_NAME),
-                format_version=np.array(FORMAT_VERSION),
-                mean=space.mean,
-                components=space.components,
-                stddev=space.stddev,
-                explained_variance_ratio=space.explained_variance_ratio,
-                n_train=np.array(space.n_train),
-                version=np.array(space.version),
-            )
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path) as fh:
+        np.savez(
+            fh,
+            format=np.array(FORMAT_NAME),
+            format_version=np.array(FORMAT_VERSION),
+            mean=space.mean,
+            components=space.components,
+            stddev=space.stddev,
+            explained_variance_ratio=space.explained_variance_ratio,
+            n_train=np.array(space.n_train),
+            version=np.array(space.version),
+        )
     return path
 
 

@@ -59,12 +59,9 @@ def model_info(ws: Workspace, number: int) -> dict:
 
 
 def read(ws: Workspace, name: str, schema=None):
-    """A workspace table, read while holding its lock: tables.read_table alone can race with a concurrent
-    upsert (pyarrow sizes the file by path before opening it, so an os.replace in between makes it read
-    the new file with the old size: "Page was smaller than expected")."""
-    path = ws.table_path(name)
-    with tables.file_lock(path):
-        return tables.read_table(path, schema if schema is not None else name)
+    """A workspace table (tables.read_table reads through one open handle, so a concurrent atomic upsert
+    cannot corrupt the read)."""
+    return tables.read_table(ws.table_path(name), schema if schema is not None else name)
 
 
 # ---- models, loaded once per process and round (tasks of a round share them) ------------------------------

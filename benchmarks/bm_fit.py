@@ -1,6 +1,6 @@
 """Projection g(S) on a synthetic workspace: accuracy and speed, one thread.
 
-    .venv/bin/python benchmarks/bm_fit.py [WORKSPACE] [--scans N]
+    .venv/bin/python -m benchmarks.bm_fit [WORKSPACE] [--scans N] [--baselines] [--set NAME=VALUE ...]
 
 PCA (k=11) from the `registered_pca` split's ground truth, projection of the `eval` split: canonical v2v of
 X0 (the paper's "PCA only"), posed v2v, fit Chamfer, seconds per scan (medians and 90th percentiles), and
@@ -9,6 +9,8 @@ baselines (small-displacement and edge-preserving offsets) run from each fit, wi
 """
 
 import argparse
+import ast
+import dataclasses
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -19,7 +21,7 @@ import numpy as np  # noqa: E402
 from benchmarks.common import PROJECT, machine  # noqa: E402
 from bliss_core import tables  # noqa: E402
 from bliss_core.baselines import NonRigidConfig, register_nonrigid  # noqa: E402
-from bliss_core.fit import FitModel, project_scan  # noqa: E402
+from bliss_core.fit import FitConfig, FitModel, project_scan  # noqa: E402
 from bliss_core.metrics import v2v_cm  # noqa: E402
 from bliss_core.shape_space import fit_shape_space, project, reconstruct  # noqa: E402
 from bliss_core.synth import load_truth  # noqa: E402
@@ -33,7 +35,10 @@ def main() -> None:
     p.add_argument("workspace", nargs="?", default=str(PROJECT / "data" / "demo"))
     p.add_argument("--scans", type=int, default=30)
     p.add_argument("--baselines", action="store_true", help="also run the two non-rigid baselines from each fit")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a FitConfig setting (a Python literal), e.g. --set fine_iterations=12")
     args = p.parse_args()
+    overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.set)}
     print("# machine:", machine(), "; threads: 1")
     template = load_template(template_path(PROJECT / "data"))
     ws = Workspace.open(args.workspace)
@@ -41,7 +46,9 @@ def main() -> None:
     truth = lambda sid: load_truth(ws.truth_dir / f"{sid}.npz")  # noqa: E731
     train = np.stack([truth(s)["canonical_verts"] for s in scans.scan_id[scans.split == "registered_pca"]])
     space = fit_shape_space(train.astype(np.float64), k=11)
-    model = FitModel(template, space)
+    model = FitModel(template, space, dataclasses.replace(FitConfig(), **overrides))
+    if overrides:
+        print("# FitConfig overrides:", overrides)
     rows = []
     for sid in list(scans.scan_id[scans.split == "eval"])[: args.scans]:
         scan, gt = load_scan(ws, sid), truth(sid)

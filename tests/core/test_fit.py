@@ -61,6 +61,21 @@ def test_recovers_a_body_of_the_space_from_a_noise_free_scan(template, space, mo
     assert abs((result.yaw_deg - true_yaw + 180) % 360 - 180) < 5
 
 
+# Weaker trunk and fine-stage priors and a tighter final trust radius: what the 0.3 cm recovery target
+# needs. Not the default: on out-of-space bodies (the small preset) these settings let the pose absorb what the
+# shape space cannot express (median canonical v2v 2.58 -> 2.85 cm, one gross failure; `benchmarks.bm_fit --set`).
+PRECISE = FitConfig(trunk_prior_deg=10.0, fine_prior_scale=0.03, trust_radius=(0.15, 0.01))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_weak_priors_recover_a_body_of_the_space_within_3_mm(template, space, seed):
+    points, canonical, _, betas = in_space_scan(template, space, seed, NOISE_FREE)
+    result = project_scan(FitModel(template, space, PRECISE), points)
+    v2v = v2v_cm(result.x0, canonical)
+    print(f"seed {seed}, weak priors: noise-free canonical v2v {v2v:.3f} cm, fit {result.fit_chamfer_mm:.2f} mm")
+    assert result.converged and v2v < 0.3  # measured 0.135 / 0.267 / 0.205 cm
+
+
 def test_standard_scanner_recovery_is_close(template, space, model):
     points, canonical, _, _ = in_space_scan(template, space, 4, STANDARD)
     result = project_scan(model, points)

@@ -19,7 +19,6 @@ os.environ["OMP_NUM_THREADS"] = "1"  # before numpy / pykdtree / open3d load the
 os.environ.setdefault("OPENBLAS_NUM_THREADS", str(_NPROC))  # OpenBLAS would otherwise follow OMP_NUM_THREADS
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -28,6 +27,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # repo root: reuse the tests' input builders
 
+from benchmarks.common import machine  # noqa: E402
 from bliss_core.chamfer import ScanIndex, _morton_order, chamfer  # noqa: E402
 from bliss_core.shape_space import fit_shape_space  # noqa: E402
 from tests.core.test_chamfer import model_and_scan  # noqa: E402
@@ -36,13 +36,7 @@ from tests.core.test_shape_space import body_registrations  # noqa: E402
 N_VERTS, N_POINTS = 6900, 100_000
 
 
-def machine() -> str:
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), cpu)
-    except OSError:
-        cpu = platform.processor() or cpu
+def libraries() -> str:
     from importlib.metadata import version
 
     import scipy
@@ -53,8 +47,8 @@ def machine() -> str:
         o3d_version = open3d.__version__
     except Exception:  # pragma: no cover - open3d needs libusb-1.0
         o3d_version = "unavailable"
-    return (f"cpu: {cpu}; nproc: {_NPROC}; python {platform.python_version()}; numpy {np.__version__}; "
-            f"scipy {scipy.__version__}; pykdtree {version('pykdtree')}; open3d {o3d_version}")
+    return (f"numpy {np.__version__}; scipy {scipy.__version__}; pykdtree {version('pykdtree')}; "
+            f"open3d {o3d_version}")
 
 
 def timed(fn, runs: int, warmup: bool = True):
@@ -146,11 +140,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     print(f"# bm_chamfer  {time.strftime('%Y-%m-%d %H:%M:%S')}")
-    print(f"# {machine()}")
-    try:
-        print(f"# load average at start: {os.getloadavg()[0]:.2f} (other work on the machine inflates times)")
-    except OSError:
-        pass
+    print(f"# {machine(libraries())}  (other work on the machine inflates times)")
     verts, scan = model_and_scan(N_VERTS, N_POINTS, seed=0)
     print(f"\n## two-sided Chamfer, {N_VERTS:,} model vertices vs {N_POINTS:,} scan points (body-sized, "
           f"shuffled), 1 thread, median of {args.runs} (ms)")

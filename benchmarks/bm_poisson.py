@@ -19,7 +19,6 @@ os.environ["OPENBLAS_NUM_THREADS"] = "1"
 os.environ["MKL_NUM_THREADS"] = "1"
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -31,6 +30,7 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # repo root: reuse the tests' input builders
 
+from benchmarks.common import machine  # noqa: E402
 from bliss_core import poisson as po  # noqa: E402
 from bliss_core.template import load_template  # noqa: E402
 from tests.core.test_poisson import random_jacobians  # noqa: E402
@@ -39,16 +39,9 @@ DEFAULT_TEMPLATE = Path(__file__).resolve().parents[1] / "data" / "templates" / 
 TARGET_MS = 20.0
 
 
-def machine() -> str:
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), cpu)
-    except OSError:
-        cpu = platform.processor() or cpu
-    return (f"cpu: {cpu}; nproc: {os.cpu_count()}; python {platform.python_version()}; numpy {np.__version__}; "
-            f"scipy {scipy.__version__}; torch {torch.__version__} ({torch.get_num_threads()} thread); "
-            f"cholespy {getattr(po.cholespy, '__version__', 'unavailable')}")
+def libraries() -> str:
+    return (f"numpy {np.__version__}; scipy {scipy.__version__}; torch {torch.__version__} "
+            f"({torch.get_num_threads()} thread); cholespy {getattr(po.cholespy, '__version__', 'unavailable')}")
 
 
 def timed(fn, runs: int):
@@ -89,7 +82,7 @@ def main() -> None:
 
     template = load_template(args.template)
     verts, faces = template.verts, template.faces
-    print(machine())
+    print(machine(libraries()))
     print(f"mesh: {args.template.parent.name}, V = {len(verts)}, F = {len(faces)}; median of {args.runs} runs (ms)")
 
     rows = []

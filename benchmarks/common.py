@@ -10,7 +10,8 @@ import numpy as np
 PROJECT = Path(__file__).resolve().parents[1]
 
 
-def machine() -> str:
+def machine(libraries: str = "") -> str:
+    """The CPU, core count, python, commit and load average (plus `libraries`, a benchmark's own versions)."""
     cpu = "unknown cpu"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -23,7 +24,7 @@ def machine() -> str:
                             text=True).stdout.strip()
     load = os.getloadavg()[0]
     return (f"{cpu}; nproc {os.cpu_count()}; python {platform.python_version()}; commit {commit}; "
-            f"load average at start {load:.2f}")
+            f"load average at start {load:.2f}" + (f"; {libraries}" if libraries else ""))
 
 
 def median(values) -> float:

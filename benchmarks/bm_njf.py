@@ -1,6 +1,7 @@
 """Benchmark: the NJF deformation network on the default template (6,890 vertices, 13,776 faces), one thread.
 
 Run:  .venv/bin/python benchmarks/bm_njf.py [--workspace data/demo] [--epochs N] [--paper-scale] [--long 3]
+      .venv/bin/python benchmarks/bm_njf.py --real [--eval-limit N]
 
 Prints the machine, then
 1. timing: seconds per training step (median over the steps of a short training) and inference seconds per
@@ -13,6 +14,11 @@ Prints the machine, then
    truth exists too, as a stand-in for the paper's |R_DEFORM| = 100) and reports v2v (cm) of X0 and of X'
    on eval, the training time, and the time a 100-pair retrain takes at these settings against the
    10-minute budget. --long F also trains F x epochs and compares.
+3. --real: the round's own path instead of stand-ins. A PCA (k = 11) of the registered_pca manual
+   registrations (as tasks/rounds.py rebuild_pca); pairs from g(S) exactly as tasks/scans.py prepare_pair
+   (`registration.deform_pair`), the pairs whose fit failed left out as retrain_njf does; the eval scans
+   registered and scored exactly as evaluate_scan (`register_points`, `evaluate_registration`). Prints eval
+   v2v (cm) PCA only vs PCA + NJF, median and mean, and the training time.
 OMP/OpenBLAS threads are set to 1 before any import and torch.set_num_threads(1).
 """
 
@@ -122,6 +128,55 @@ def accuracy(system, config, train_pairs, eval_pairs, label: str):
     return v2v_x0, v2v_njf, history, prep_s / len(train)
 
 
+def real_loop(workspace: Path, template, system, config, eval_limit: int | None) -> None:
+    """Section 3 of the module doc: the round's path (g, un-posed scan, NJF, evaluation)."""
+    import pandas as pd
+
+    from bliss_core import registration, tables
+    from bliss_core.fit import FitModel
+    from bliss_core.workspace import Workspace, load_scan
+
+    ws = Workspace.open(workspace)
+    cfg = registration.BlissConfig(njf=config)
+    scans = pd.read_parquet(ws.table_path("scans"))
+    regs = pd.read_parquet(ws.table_path("registrations"))
+    manual = regs[regs.source == "manual"].set_index("scan_id")
+    ids = lambda split: sorted(scans[(scans.split == split) & (scans.status == "ok")].scan_id)  # noqa: E731
+    space = fit_shape_space(tables.stack_verts(manual.loc[ids("registered_pca"), "verts"]).astype(np.float64),
+                            k=cfg.k)
+    fit_model = FitModel(template, space, cfg.fit)
+    t0 = time.perf_counter()
+    samples, skipped = [], []
+    for scan_id in ids("registered_deform"):
+        x0, canonical, fit = registration.deform_pair(fit_model, load_scan(ws, scan_id).points)
+        if not registration.njf_pair_usable(fit.fit_chamfer_mm, cfg):
+            skipped.append(f"{scan_id} ({fit.fit_chamfer_mm:.0f} mm)")
+            continue
+        target = tables.list_to_verts(manual.loc[scan_id, "verts"])
+        samples.append(njf.prepare_sample(system, x0, canonical, target, config=config))
+    prep_s = time.perf_counter() - t0
+    model, history = njf.train_njf(system, samples, config, progress=sys.stderr.isatty())
+    print(f"real loop: {len(samples)} pairs from g(S) in {prep_s:.0f} s (left out, fit failed: {skipped or 'none'}); "
+          f"train {history['seconds']:.0f} s ({history['seconds_per_step']:.3f} s/step, {history['steps']} steps), "
+          f"kept epoch {history['best_epoch']} of {config.epochs}")
+    if history["validation_loss"]:
+        print(f"  validation loss: before {history['initial_validation_loss']:.2f}, best "
+              f"{min(history['validation_loss']):.2f}")
+    round_model = registration.RoundModel(template, fit_model, system, model, cfg, "bm_njf-real")
+    rows, njf_s = [], []
+    for scan_id in ids("eval")[:eval_limit]:
+        truth = synth.load_truth(ws.truth_dir / f"{scan_id}.npz")["canonical_verts"]
+        reg = registration.register_points(round_model, load_scan(ws, scan_id).points)
+        rows.append(registration.evaluate_registration(reg.x0, reg.verts, truth, template.faces))
+        njf_s.append(reg.seconds_njf)
+    pca, deformed = (np.array([r[k] for r in rows]) for k in ("v2v_pca_cm", "v2v_njf_cm"))
+    print(f"  eval v2v (cm, {len(rows)} scans): PCA only median {np.median(pca):.3f} mean {pca.mean():.3f}; "
+          f"PCA + NJF median {np.median(deformed):.3f} mean {deformed.mean():.3f} "
+          f"({100 * (pca.mean() - deformed.mean()) / pca.mean():+.1f} % lower mean); NJF better on "
+          f"{int((deformed < pca).sum())} of {len(rows)}; NJF step of register_points {statistics.median(njf_s):.3f} s "
+          "(median, un-posing included)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--template", type=Path, default=DEFAULT_TEMPLATE)
@@ -131,6 +186,8 @@ def main() -> None:
                         help=f"train on {PAPER_PAIRS} unregistered scans (stand-in for |R_DEFORM| = 100)")
     parser.add_argument("--long", type=float, default=0.0, help="also train this many times the epochs")
     parser.add_argument("--timing-only", action="store_true")
+    parser.add_argument("--real", action="store_true", help="pairs from g(S) and evaluation as in a round")
+    parser.add_argument("--eval-limit", type=int, default=None, help="--real: at most this many eval scans")
     args = parser.parse_args()
     torch.set_num_threads(1)
     config = njf.NJFConfig(epochs=args.epochs, threads=1, device="cpu")
@@ -141,6 +198,11 @@ def main() -> None:
     print(f"mesh: {args.template.parent.name}, V = {system.n_verts}, F = {system.n_faces}; {config}")
 
     have_data = (args.workspace / "tables" / "scans.parquet").is_file()
+    if args.real:
+        if not have_data:
+            raise SystemExit(f"--real needs a workspace with scans and registrations; {args.workspace} has none.")
+        real_loop(args.workspace, template, system, config, args.eval_limit)
+        return
     if have_data:
         space = pca_of(args.workspace)
         eval_pairs = stand_in_pairs(args.workspace, template, space, "eval")

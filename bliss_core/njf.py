@@ -36,7 +36,8 @@ jacobian_loss_weight * mean_t |P_t B_t - J_t(X) B_t|_F^2 (tangent-restricted Jac
 
 Training (`train_njf`): AdamW, one pair per step, cosine decay of the learning rate, and early stopping: a
 seeded validation_fraction of the pairs is held out and the weights of the epoch with the lowest validation
-loss are returned. Measured on the stand-in pairs of data/demo (benchmarks/bm_njf.py), without it a 3x
+loss are returned (the starting weights when no epoch beats them). Measured on the stand-in pairs of data/demo
+(benchmarks/bm_njf.py, validation_fraction 0.1), without it a 3x
 longer training over-fits (100 pairs: eval v2v 1.113 cm at 40 epochs, 1.219 cm at 120); with it the 3x
 training is within 0.2 % of the default (1.121 vs 1.122 cm).
 
@@ -125,10 +126,14 @@ class NJFConfig:
     (a regularizer; 0.3 did not reduce over-fitting here)."""
     batch_size: int = 1
     """Pairs per optimizer step (the paper: one)."""
-    validation_fraction: float = 0.1
+    validation_fraction: float = 0.3
     """Share of the training pairs held out (seeded choice, at least one when > 0 and there are >= 2 pairs)
-    to keep the weights of the epoch with the lowest validation loss (early stopping: with tens of pairs
-    the network over-fits long trainings). 0: train on all pairs and keep the last epoch."""
+    to keep the weights of the epoch with the lowest validation loss, or the starting weights when no epoch
+    beats them (early stopping: with tens of pairs the network over-fits long trainings). 0: train on all
+    pairs and keep the last epoch. Measured on data/demo (benchmarks/bm_njf.py): with the 19 usable pairs of
+    round 1 (X0 from g(S), --real) 0.1 holds out 2 pairs, on which later epochs looked better, and eval v2v
+    got worse than PCA only (mean 3.03 vs 2.94 cm); 0.3 holds out 6, keeps epoch 1 and ties PCA only (2.943
+    vs 2.941). On the stand-in pairs 0.3 costs little (eval 1.486 -> 1.285 cm, 1.258 with 0.1)."""
     seed: int = 0
     """Seeds the weights, the order of the pairs and the scan / vertex subsamples."""
     threads: int | None = 1
@@ -516,11 +521,14 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     """Train f on pairs (X0, S_X) -> X. Returns (model in eval mode on the CPU, history).
 
     samples: Samples with targets (`prepare_sample(..., target=X, config=config)`); a seeded
-    config.validation_fraction of them is held out to pick the best epoch (early stopping). init_state: None
+    config.validation_fraction of them is held out to pick the best epoch (early stopping; epoch 0, the
+    starting weights, counts too: when no epoch lowers the held-out loss, the fresh model (X' = X0) or the
+    warm start is returned). init_state: None
     (fresh weights from config.seed; feature statistics from these samples), or a previous NJFModel or its
     state_dict to warm start from (its feature statistics are kept). history: loss, vertex_loss,
     jacobian_loss (per-epoch means over the training pairs), validation_loss (per epoch, empty without
-    held-out pairs), best_epoch (1-based; the returned weights), seconds (wall, whole training),
+    held-out pairs), initial_validation_loss (before the first epoch, with held-out pairs), best_epoch
+    (1-based; 0: the starting weights were kept), seconds (wall, whole training),
     seconds_per_step (median), steps, n_train, n_validation, device, threads. Deterministic for a seed on the CPU with a fixed thread count.
     """
     from tqdm.auto import tqdm
@@ -553,6 +561,10 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
         history = {"loss": [], "vertex_loss": [], "jacobian_loss": [], "validation_loss": []}
         step_times = []
         best = (np.inf, 0, None)  # (validation loss, epoch, state)
+        if held_out:  # epoch 0: the starting weights (X' = X0 when fresh) stay unless an epoch beats them
+            best = (_validation_loss(model, system, held_out, config, device), 0,
+                    {k: v.detach().clone() for k, v in model.state_dict().items()})
+            history["initial_validation_loss"] = best[0]
         bar = tqdm(range(config.epochs), desc="njf", unit="epoch", disable=not progress, leave=False)
         for epoch in bar:
             model.train()

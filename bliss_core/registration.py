@@ -63,6 +63,7 @@ __all__ = [
     "load_round_model",
     "model_version",
     "njf_checkpoint_version",
+    "njf_pair_usable",
     "plan_round",
     "register_points",
     "render_histogram_png",
@@ -76,6 +77,7 @@ __all__ = [
 RUN_CONTROL_FIELDS = ("rounds", "max_workers", "torch_threads", "task_runner", "dask_address")
 """BlissConfig fields that change how a run executes, not what it computes (left out of the digest)."""
 TASK_RUNNERS = ("threads", "processes", "dask")
+DEFORMERS = ("njf", "displacement", "edge")
 
 
 def _is_int(x) -> bool:
@@ -99,6 +101,10 @@ class BlissConfig:
     """Settings of the deformation network f and its training."""
     use_njf: bool = True
     """False: "PCA only" (X' = X0, no deformation model is trained)."""
+    deformer: str = "njf"
+    """The deformation model f when use_njf is true: "njf" (Neural Jacobian Fields, trained each round) or one
+    of the paper's non-rigid baselines, "displacement" (BASELINE 1) or "edge" (BASELINE 2), from
+    `baselines.register_nonrigid` with its default settings (nothing is trained)."""
     threshold_ceiling_mm: float = 20.0
     """Absolute cap of the acceptance threshold (Chamfer, mm): th = min(min(D) + std(D), ceiling)."""
     chamfer_trim_fraction: float = 0.0
@@ -130,6 +136,8 @@ class BlissConfig:
         for name in ("use_njf", "njf_warm_start", "evaluate_rounds"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.deformer not in DEFORMERS:
+            raise ConfigError(f"deformer must be one of {DEFORMERS}, got {self.deformer!r}")
         if not _is_number(self.threshold_ceiling_mm) or self.threshold_ceiling_mm <= 0:
             raise ConfigError(f"threshold_ceiling_mm must be a positive number of millimetres, got "
                               f"{self.threshold_ceiling_mm!r}")
@@ -146,6 +154,11 @@ class BlissConfig:
         if self.dask_address is not None and (not isinstance(self.dask_address, str) or not self.dask_address):
             raise ConfigError(f"dask_address must be a scheduler address such as 'tcp://host:8786' or null, "
                               f"got {self.dask_address!r}")
+
+    @property
+    def trains_njf(self) -> bool:
+        """True when rounds train an NJF (use_njf with the "njf" deformer)."""
+        return self.use_njf and self.deformer == "njf"
 
     @property
     def workers(self) -> int:
@@ -208,6 +221,8 @@ class BlissConfig:
         data = {k: v for k, v in self.to_dict().items() if k not in RUN_CONTROL_FIELDS}
         data["njf"].pop("threads", None)  # speed only
         data["njf"].pop("device", None)
+        if data["deformer"] == "njf":
+            del data["deformer"]  # the default: digests of workspaces from before the field stay valid
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -528,6 +543,12 @@ def deform_pair(fit_model: FitModel, points) -> tuple[np.ndarray, np.ndarray, An
     return fit.x0, canonical, fit
 
 
+def njf_pair_usable(fit_chamfer_mm: float, config: BlissConfig) -> bool:
+    """A training pair of f is used only when its fit g(S_X) succeeded (Chamfer within the fit's ceiling): a
+    failed fit's X0 (measured on data/demo: one of 20, 11 cm v2v) dominates the squared vertex loss."""
+    return bool(math.isfinite(fit_chamfer_mm) and fit_chamfer_mm <= config.fit.max_fit_chamfer_mm)
+
+
 def register_points(model: RoundModel, points) -> ScanRegistration:
     """Register scan points (P, 3; pipeline frame: metres, z up, floor z=0) with a round's model: g, then f,
     then posing (module doc, steps 1-4). Raises ScanError for unusable points."""
@@ -538,11 +559,19 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
     fit = project_scan(model.fit_model, points)
     t1 = time.perf_counter()
     verts = fit.x0
+    posed = None
     if model.njf is not None:
         canonical = unpose_scan(model.template, points, fit.x0, fit.pose)
         sample = njf.prepare_sample(model.system, fit.x0, canonical, config=model.njf.config)
         verts = njf.predict(model.njf, model.system, [sample])[0]
-    posed = _pose(model.template, verts, fit.pose)
+    elif model.config.use_njf and model.config.deformer != "njf":  # a non-rigid baseline in place of f
+        from bliss_core.baselines import NonRigidConfig, register_nonrigid
+
+        result = register_nonrigid(model.template, fit.x0, fit.pose, points,
+                                   NonRigidConfig(kind=model.config.deformer))
+        verts, posed = result.canonical, result.posed  # posed with X0's joints (see baselines' module doc)
+    if posed is None:
+        posed = _pose(model.template, verts, fit.pose)
     return ScanRegistration(betas=np.asarray(fit.betas), pose=np.asarray(fit.pose), x0=np.asarray(fit.x0),
                             verts=np.asarray(verts), posed=posed, fit_chamfer_mm=float(fit.fit_chamfer_mm),
                             converged=bool(fit.converged), message=fit.message, seconds_fit=t1 - t0,

@@ -59,7 +59,7 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     # 2. the deformation model, trained on R_DEFORM
     t = time.perf_counter()
     pairs = []
-    if cfg.use_njf:
+    if cfg.trains_njf:
         log.info(f"round {number}: fitting the shape space to the {len(plan['r_deform'])} training scans")
         futures = prepare_pair.map(unmapped(workspace), unmapped(number), plan["r_deform"])
         pairs = _results(futures)
@@ -99,7 +99,7 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     decisions = _results(prune_scan.map(scores, unmapped(th["threshold_mm"])))
     timings["total"] = time.perf_counter() - t_start
     row = commit_round(workspace, number, plan, decisions, th, timings)
-    _publish(ws, number, row, th, scores, eval_rows, model)
+    _publish(ws, number, row, th, scores, model)
     return plain(row)
 
 
@@ -125,8 +125,9 @@ def _collect(futures) -> tuple[list, list[str]]:
     return results, crashed
 
 
-def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], eval_rows: list[dict], model: dict):
-    """The round's artifacts (figures table, markdown summary with histograms) and reports/round-NNN.md."""
+def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: dict):
+    """The round's artifacts (figures table, rounds table, markdown summary with histograms) and its report."""
+    body, images = write_round_report(ws, number, row, th, scores, model)
     figures = [
         ("R_PCA size (registrations in the shape space)", row["n_pca"]),
         ("R_DEFORM size (training pairs of the deformation model)", row["n_deform"]),
@@ -151,7 +152,13 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], eval_rows
     create_table_artifact(
         table=[plain(r) for r in history.to_dict("records")], key=artifact_key(ws, "rounds"),
         description=f"BLiSS rounds of {ws.root}: |R_PCA|, pending, threshold, accepted, eval v2v, seconds")
+    create_markdown_artifact(
+        markdown=body + "\n" + "\n\n".join(f"![{name}]({png_data_url(png)})" for name, png in images),
+        key=artifact_key(ws, "round", number, "summary"), description=f"BLiSS round {number} of {ws.root}")
 
+
+def write_round_report(ws, number: int, row: dict, th: dict, scores: list[dict], model: dict):
+    """reports/round-NNN.md and its histograms (PNG); returns (markdown body, [(name, png bytes)])."""
     evals = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
     evals = evals[(evals["round"] == number) & (evals["model_version"] == model["model_version"])]
     images = []
@@ -189,6 +196,4 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], eval_rows
     files = "\n".join(f"![{name}](round-{number:03d}-{'v2v' if 'v2v' in name else 'scores'}.png)"
                       for name, _ in images)
     (ws.reports_dir / f"round-{number:03d}.md").write_text(body + "\n" + files + "\n")
-    create_markdown_artifact(
-        markdown=body + "\n" + "\n\n".join(f"![{name}]({png_data_url(png)})" for name, png in images),
-        key=artifact_key(ws, "round", number, "summary"), description=f"BLiSS round {number} of {ws.root}")
+    return body, images

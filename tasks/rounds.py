@@ -19,7 +19,8 @@ from prefect.cache_policies import NO_CACHE
 
 from bliss_core import tables
 from bliss_core.errors import ConfigError, WorkspaceError
-from bliss_core.registration import (EVALUATIONS, BlissConfig, load_npz, model_version, njf_checkpoint_version,
+from bliss_core.registration import (EVALUATIONS, BlissConfig, load_npz, model_version,
+                                     njf_checkpoint_version, njf_pair_usable,
                                      plan_round, read_json, sha256_arrays, template_content_digest, threshold,
                                      worker_threads, write_json)
 from tasks._common import logger, open_workspace, read, round_config, round_info, round_paths
@@ -47,7 +48,7 @@ def start_round(workspace: str, number: int, config: dict, template_path: str) -
         raise ConfigError(f"round {number}: a shape space of k = {cfg.k} components needs at least {cfg.k + 1} "
                           f"registrations, R_PCA has {len(plan.r_pca)} (manual registered_pca + accepted); "
                           f"lower k or add manual registrations")
-    if cfg.use_njf and not plan.r_deform:
+    if cfg.trains_njf and not plan.r_deform:
         raise ConfigError(f"round {number}: the deformation model needs manual registrations of the "
                           "registered_deform split, the workspace has none; add some or set use_njf to false")
     template = load_template(Path(template_path))
@@ -128,7 +129,12 @@ def retrain_njf(workspace: str, number: int, pairs: list[dict]) -> dict:
     history = {}
     reused = True
     used = sorted((p for p in pairs if p.get("status") == "ok"), key=lambda p: p["scan_id"])
-    if cfg.use_njf:
+    failed_fits = [p["scan_id"] for p in used if not njf_pair_usable(float(p["fit_chamfer_mm"]), cfg)]
+    if failed_fits and cfg.trains_njf:
+        logger().warning(f"round {number}: {len(failed_fits)} training pair(s) left out, their fit g(S) failed "
+                         f"(Chamfer above {cfg.fit.max_fit_chamfer_mm} mm): {failed_fits}")
+    used = [p for p in used if p["scan_id"] not in failed_fits]
+    if cfg.trains_njf:  # a baseline deformer (cfg.deformer) trains nothing
         if not used:
             raise WorkspaceError(f"round {number}: none of the {len(pairs)} registered_deform scans could be "
                                  "fitted, so there is nothing to train the deformation model on; see the log")
@@ -263,7 +269,8 @@ def commit_round(workspace: str, number: int, plan: dict, decisions: list[dict],
     # evaluation summary
     evals = read(ws, "evaluations", EVALUATIONS)
     evals = evals[(evals["round"] == number) & (evals["model_version"] == model.get("model_version"))]
-    evals = evals[evals["scan_id"].isin(plan.get("eval", []))]
+    # in scan order: the rows arrive in the order the tasks finished, and a float sum depends on its order
+    evals = evals[evals["scan_id"].isin(plan.get("eval", []))].sort_values("scan_id")
     v2v_pca = float(evals["v2v_pca_cm"].mean()) if len(evals) else None
     v2v_njf = float(evals["v2v_njf_cm"].mean()) if len(evals) else None
     row = dict(round=number, n_pca=len(plan["r_pca"]), n_deform=len(plan["r_deform"]),

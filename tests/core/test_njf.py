@@ -48,6 +48,15 @@ def make_pairs(system: po.PoissonSystem, n: int, seed: int = 0, n_points: int = 
     return pairs
 
 
+def scaled_pairs(system: po.PoissonSystem, n: int):
+    """n pairs (x0, scan_canonical, target) that share one learnable relation: the target is X0 scaled by 1.1."""
+    pairs = []
+    for i in range(n):
+        x0 = deformed(system.verts, i)
+        pairs.append((x0, surface_points(1.1 * x0, system.faces, 500, 100 + i), 1.1 * x0))
+    return pairs
+
+
 @pytest.fixture(scope="module")
 def sphere():
     return po.poisson_system(*icosphere(2))
@@ -197,13 +206,30 @@ def test_training_with_regularization_and_batches_runs(sphere, samples):
 
 def test_validation_keeps_best_epoch(sphere):
     cfg = tiny_config(epochs=6, validation_fraction=0.25)
-    samples = [njf.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in make_pairs(sphere, 4)]
+    samples = [njf.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in scaled_pairs(sphere, 4)]
     model, history = njf.train_njf(sphere, samples, cfg, progress=False)
     assert history["n_train"] == 3 and history["n_validation"] == 1 and history["steps"] == 18
     val = history["validation_loss"]
+    assert min(val) < history["initial_validation_loss"]  # training helped the held-out pair here
     assert len(val) == 6 and history["best_epoch"] == int(np.argmin(val)) + 1
     held_out = [s for s in samples if njf._validation_loss(model, sphere, [s], cfg, "cpu") == pytest.approx(min(val))]
     assert len(held_out) == 1  # the returned weights are those of the best epoch
+
+
+def test_validation_keeps_starting_weights_when_no_epoch_helps(sphere):
+    """A held-out pair whose target is X0 itself: every trained epoch moves away from it, so the fresh model
+    (X' = X0) is returned with best_epoch 0."""
+    cfg = tiny_config(epochs=4, validation_fraction=0.25)
+    pairs = scaled_pairs(sphere, 4)
+    held = njf._split_validation(list(range(4)), 0.25, np.random.default_rng(cfg.seed))[1]
+    assert len(held) == 1
+    pairs[held[0]] = (pairs[held[0]][0], pairs[held[0]][1], pairs[held[0]][0])  # target = X0
+    samples = [njf.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in pairs]
+    model, history = njf.train_njf(sphere, samples, cfg, progress=False)
+    assert history["best_epoch"] == 0 and history["steps"] == 12
+    assert min(history["validation_loss"]) > history["initial_validation_loss"]
+    for pred, (x0, _, _) in zip(njf.predict(model, sphere, samples), pairs):
+        np.testing.assert_allclose(pred, x0, atol=1e-12)
 
 
 def test_training_needs_targets(sphere):
@@ -372,3 +398,12 @@ def test_save_checks_config(trained, tmp_path):
     model, _ = trained
     with pytest.raises(ConfigError, match="do not match"):
         njf.save_checkpoint(model, tiny_config(width=64), tmp_path / "x.safetensors")
+
+
+def test_pairs_with_a_failed_fit_are_not_used_for_training():
+    from bliss_core.registration import BlissConfig, njf_pair_usable
+
+    cfg = BlissConfig()
+    ceiling = cfg.fit.max_fit_chamfer_mm
+    assert njf_pair_usable(0.4 * ceiling, cfg) and njf_pair_usable(ceiling, cfg)
+    assert not njf_pair_usable(1.9 * ceiling, cfg) and not njf_pair_usable(float("nan"), cfg)

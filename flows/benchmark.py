@@ -1,0 +1,678 @@
+"""`benchmark`: the paper's protocol (DESIGN.md section 1) on a synthetic collection, and its report.
+
+Arms, each a workspace of its own under WORKSPACE/reports/benchmark/arms/<arm> (scans and truth linked, not
+copied; tables copied and, for some arms, re-split), run through the ordinary `bootstrap` / `round` flows, so
+each resumes where it stopped; a finished arm (arm.json complete, same settings) is skipped:
+
+- pca_njf: BLiSS PCA + NJF; pca_only: BLiSS PCA only (use_njf false);
+- baseline_displacement / baseline_edge: the loop with the non-rigid baselines in place of NJF (BASELINE 1 / 2);
+- full_annotation: every scan but the eval split registered by hand (its ground truth), the unregistered
+  ones split evenly between R_PCA and R_DEFORM; one round (the upper bound);
+- label_<p>: BLiSS PCA + NJF started from p % of the manual R_PCA and R_DEFORM (the rest become unregistered).
+
+Then the report under WORKSPACE/reports/benchmark/ (report.md, PNG figures, Parquet tables): the Table 2
+analogue, per-round v2v histograms and error heat maps of one eval scan (Figure 3), diversity by farthest-point
+sampling (Table 4), shape modes (Figure 5), trimesh's nricp_amberg from the same starting alignment, label
+efficiency, speed, and the paper's targets met or missed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from prefect import flow, task
+from prefect.artifacts import create_markdown_artifact
+from prefect.cache_policies import NO_CACHE
+from prefect.logging import get_run_logger
+
+from bliss_core import tables
+from bliss_core.errors import ConfigError, WorkspaceError
+from bliss_core.registration import (EVALUATIONS, BlissConfig, RoundPaths, default_data_root, read_json,
+                                     register_points, score_registration, worker_threads, write_json)
+from bliss_core.workspace import Workspace
+from flows._runtime import artifact_key, completed_rounds, resolve_template
+from flows.bootstrap import bootstrap
+from flows.round import round_flow
+
+_NO_CACHE = dict(cache_policy=NO_CACHE, persist_result=False)
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How much of the protocol a scale runs."""
+
+    rounds: int
+    """Rounds of the main arms (pca_njf, pca_only)."""
+    side_rounds: int
+    """Rounds of the baseline and label-efficiency arms."""
+    config: dict = field(default_factory=dict)
+    """BlissConfig settings of every arm."""
+    label_fractions: tuple[float, ...] = (0.25, 0.5)
+    """Starting shares of the manual registrations (the paper's 25 + 25 and 50 + 50 of 100 + 100)."""
+    peer_scans: int | None = 10
+    """Eval scans given to the trimesh peer (None: all)."""
+    peer_points: int | None = 50_000
+    """Scan points given to the peer."""
+    peer_steps: tuple | None = None
+    """The peer's schedule (None: trimesh's default; see `peers.NricpConfig.steps`)."""
+    diversity_pool: int = 5000
+    diversity_samples: int = 500
+
+
+SCALES = {
+    # tiny: structure only (tests, on two shared cores); shorter fits, a small network, a short peer schedule
+    "tiny": Scale(rounds=2, side_rounds=1, label_fractions=(0.5,), peer_scans=1, peer_points=3000,
+                  peer_steps=((0.02, 0.0, 0.5, 3), (0.01, 0.0, 0.0, 3)), diversity_pool=300, diversity_samples=50,
+                  config=dict(k=8, max_workers=2, fit=dict(coarse_iterations=10, fine_iterations=4),
+                              njf=dict(width=32, depth=2, code_width=32, n_scan_points=256, n_shape_points=256,
+                                       epochs=5))),
+    "small": Scale(rounds=3, side_rounds=1, peer_scans=5),
+    "paper": Scale(rounds=3, side_rounds=3, peer_scans=None),
+}
+PRESET_OF = {"tiny": "tiny", "small": "small", "paper": "paper"}
+
+ARM_TITLES = {
+    "full_annotation": "FULL ANNOTATION (PCA + NJF on all but the eval set)",
+    "baseline_displacement": "BASELINE 1 (small-displacement non-rigid)",
+    "baseline_edge": "BASELINE 2 (edge-preserving non-rigid)",
+    "pca_only": "BLiSS PCA only",
+    "pca_njf": "BLiSS PCA + NJF",
+}
+
+
+@dataclass(frozen=True)
+class Arm:
+    name: str
+    setup: str  # "as_is", "full" or "label"
+    overrides: dict
+    rounds: int
+    fraction: float = 1.0
+
+    @property
+    def uses_x0(self) -> bool:
+        """The arm's registration is X0 (PCA only)."""
+        return self.overrides.get("use_njf") is False
+
+
+def arms_of(scale: Scale) -> list[Arm]:
+    arms = [Arm("pca_njf", "as_is", {}, scale.rounds),  # in the order they run (most needed first)
+            Arm("full_annotation", "full", {}, 1),
+            Arm("pca_only", "as_is", {"use_njf": False}, scale.rounds),
+            Arm("baseline_displacement", "as_is", {"deformer": "displacement"}, scale.side_rounds),
+            Arm("baseline_edge", "as_is", {"deformer": "edge"}, scale.side_rounds)]
+    arms += [Arm(f"label_{round(100 * f)}", "label", {}, scale.side_rounds, f) for f in scale.label_fractions]
+    return arms
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _write_parquet(df: pd.DataFrame, path: Path) -> Path:
+    with tables.atomic_open(path) as f:
+        df.to_parquet(f, index=False)
+    return path
+
+
+def _write_png(png: bytes, path: Path) -> Path:
+    with tables.atomic_open(path) as f:
+        f.write(png)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------------
+# Arms
+
+
+@task(name="prepare_arm", task_run_name="prepare-arm-{arm_name}", **_NO_CACHE)
+def prepare_arm(workspace: str, arm_dir: str, arm_name: str, setup: str, fraction: float, config: dict) -> dict:
+    """The arm's workspace: scans/ and truth/ linked to the collection's, tables copied and re-split for the
+    arm. Kept as it is when it exists with the same setup (rounds resume in it). Returns the arm's config
+    (k lowered to |R_PCA| - 1 when the arm starts from fewer registrations)."""
+    src = Workspace.open(workspace)
+    arm = Path(arm_dir)
+    marker = arm / "arm.json"
+    old = read_json(marker)
+    setup_key = dict(setup=setup, fraction=fraction, source=str(src.root))
+    if old is not None:
+        if old.get("setup_key") != setup_key:
+            raise WorkspaceError(f"{arm} was prepared for another setup ({old.get('setup_key')}); delete the folder "
+                                 "to prepare it again")
+        return old["config"]
+    arm.mkdir(parents=True, exist_ok=True)
+    for sub in ("scans", "truth"):
+        link = arm / sub
+        if not link.exists():
+            link.symlink_to(getattr(src, f"{sub}_dir").resolve(), target_is_directory=True)
+    ws = Workspace.create(arm)
+    scans = tables.read_table(src.table_path("scans"), tables.SCANS)
+    regs = tables.read_table(src.table_path("registrations"), tables.REGISTRATIONS)
+    regs = regs[regs["source"] == "manual"]  # the arm starts from the manual registrations only
+    cfg = BlissConfig.coerce(config)
+    if setup == "full":
+        from bliss_core.synth import load_truth
+
+        extra = sorted(scans.loc[(scans["status"] == "ok") & (scans["split"] == "unregistered"), "scan_id"])
+        new_split = {s: ("registered_pca" if i % 2 == 0 else "registered_deform") for i, s in enumerate(extra)}
+        rows = []
+        for s in extra:
+            truth = load_truth(src.truth_dir / f"{s}.npz")
+            rows.append(dict(scan_id=s, source="manual", round=0, verts=tables.verts_to_list(truth["canonical_verts"]),
+                             pose=truth["pose"].astype(np.float32)))
+        scans = scans.assign(split=[new_split.get(s, sp) for s, sp in zip(scans["scan_id"], scans["split"])])
+        regs = pd.concat([regs, tables.to_arrow(tables.REGISTRATIONS, rows).to_pandas()], ignore_index=True)
+    elif setup == "label":
+        keep = set()
+        for split in ("registered_pca", "registered_deform"):
+            ids = sorted(scans.loc[(scans["status"] == "ok") & (scans["split"] == split), "scan_id"])
+            keep |= set(ids[:max(2 if split == "registered_pca" else 1, round(fraction * len(ids)))])
+        demote = {s for s, sp in zip(scans["scan_id"], scans["split"]) if sp.startswith("registered") and s not in keep}
+        scans = scans.assign(split=["unregistered" if s in demote else sp for s, sp in zip(scans["scan_id"], scans["split"])])
+        regs = regs[~regs["scan_id"].isin(demote)]
+        n_pca = int(((scans["split"] == "registered_pca") & (scans["status"] == "ok")).sum())
+        if cfg.k > n_pca - 1:
+            cfg = cfg.replace(k=n_pca - 1)
+    elif setup != "as_is":
+        raise ConfigError(f"unknown arm setup {setup!r}")
+    tables.write_table(tables.SCANS, scans, ws.table_path("scans"))
+    tables.write_table(tables.REGISTRATIONS, regs, ws.table_path("registrations"))
+    write_json(marker, dict(arm=arm_name, setup_key=setup_key, config=cfg.to_dict(), status="prepared",
+                            prepared_at=_now()))
+    return cfg.to_dict()
+
+
+def _arm_complete(arm_dir: Path, digest: str, rounds: int) -> bool:
+    """Complete with the same settings, for at least `rounds` rounds (or stopped before them)."""
+    info = read_json(arm_dir / "arm.json")
+    return bool(info and info.get("status") == "complete" and info.get("config_digest") == digest
+                and (info.get("rounds", 0) >= rounds or info.get("stopped_early")))
+
+
+def run_arm(workspace: str, bench_dir: Path, arm: Arm, base: dict, template: str) -> dict:
+    """Prepare and run one arm (skipped when it is complete with the same settings)."""
+    log = get_run_logger()
+    arm_dir = bench_dir / "arms" / arm.name
+    config = dict(base, **arm.overrides)
+    cfg = BlissConfig.coerce(prepare_arm(workspace, str(arm_dir), arm.name, arm.setup, arm.fraction, config))
+    if _arm_complete(arm_dir, cfg.digest(), arm.rounds):
+        log.info(f"benchmark arm {arm.name}: complete, skipped")
+        return dict(arm=arm.name, skipped=True)
+    t0 = time.perf_counter()
+    log.info(f"benchmark arm {arm.name}: {arm.rounds} round(s) in {arm_dir}")
+    if arm.setup == "full":  # nothing is pending: one round, run directly (bootstrap stops when U is empty)
+        if 1 not in completed_rounds(Workspace.open(arm_dir)):
+            round_flow.with_options(flow_run_name=f"{arm.name}-round-1")(str(arm_dir), 1, cfg.to_dict(), template)
+    else:
+        bootstrap.with_options(flow_run_name=f"{arm.name}-bootstrap")(str(arm_dir), rounds=arm.rounds,
+                                                                       config=cfg.to_dict(), template=template)
+    n_done = len(completed_rounds(Workspace.open(arm_dir)))
+    info = read_json(arm_dir / "arm.json")
+    info.update(status="complete", config_digest=cfg.digest(), finished_at=_now(), rounds=n_done,
+                stopped_early=n_done < arm.rounds, seconds=info.get("seconds", 0.0) + time.perf_counter() - t0)
+    write_json(arm_dir / "arm.json", info)
+    return dict(arm=arm.name, skipped=False, seconds=time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Reading the arms
+
+
+def _finished_arms(bench_dir: Path, arms: list[Arm]) -> list[Arm]:
+    return [a for a in arms if (read_json(bench_dir / "arms" / a.name / "arm.json") or {}).get("status") == "complete"]
+
+
+def _arm_tables(bench_dir: Path, arms: list[Arm]) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """(rounds, evaluations, scores) of every finished arm, with an `arm` column."""
+    rounds, evals, scores = [], [], []
+    for a in arms:
+        ws = Workspace.open(bench_dir / "arms" / a.name)
+        done = set(completed_rounds(ws))
+        r = tables.read_table(ws.table_path("rounds"), tables.ROUNDS)
+        e = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
+        s = tables.read_table(ws.table_path("scores"), tables.SCORES)
+        njf_seconds = []
+        for n in r["round"]:
+            hist = (read_json(RoundPaths(ws.rounds_dir, int(n)).njf_info) or {}).get("history") or {}
+            njf_seconds.append(hist.get("seconds", math.nan))
+        rounds.append(r[r["round"].isin(done)].assign(
+            arm=a.name, seconds_njf_train=[x for n, x in zip(r["round"], njf_seconds) if n in done]))
+        evals.append(e[e["round"].isin(done)].assign(arm=a.name))
+        scores.append(s[s["round"].isin(done)].assign(arm=a.name))
+    cat = lambda dfs: pd.concat(dfs, ignore_index=True) if dfs else pd.DataFrame()  # noqa: E731
+    return cat(rounds), cat(evals), cat(scores)
+
+
+def table2_rows(arms: list[Arm], rounds: pd.DataFrame, evals: pd.DataFrame) -> list[dict]:
+    """Table 2 analogue: each arm's last round on R_EVAL (X0 for PCA only, X' otherwise), with set sizes."""
+    out = []
+    for a in arms:
+        r = rounds[rounds["arm"] == a.name].sort_values("round")
+        if r.empty:
+            continue
+        last = int(r["round"].iloc[-1])
+        e = evals[(evals["arm"] == a.name) & (evals["round"] == last)]
+        kind = "pca" if a.uses_x0 else "njf"
+        first = evals[(evals["arm"] == a.name) & (evals["round"] == int(r["round"].iloc[0]))]
+        out.append(dict(arm=a.name, method=ARM_TITLES.get(a.name, f"BLiSS PCA + NJF from {round(100 * a.fraction)} %"),
+                        rounds=last, n_pca_start=int(r["n_pca"].iloc[0]), n_pca_final=int(r["n_pca"].iloc[-1]
+                                                                                          + r["n_accepted"].iloc[-1]),
+                        n_deform=int(r["n_deform"].iloc[0]), n_eval=int(len(e)), n_u=int(r["n_pending"].iloc[0]),
+                        v2v_cm=float(e[f"v2v_{kind}_cm"].mean()) if len(e) else math.nan,
+                        v2v_median_cm=float(e[f"v2v_{kind}_cm"].median()) if len(e) else math.nan,
+                        v2p_cm=float(e[f"v2p_{kind}_cm"].mean()) if len(e) else math.nan,
+                        v2v_round1_cm=float(first[f"v2v_{kind}_cm"].mean()) if len(first) else math.nan))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Per-scan analyses (Figure 3 heat maps, peer, speed)
+
+
+def _arm_ws(bench_dir: Path, name: str) -> Workspace:
+    return Workspace.open(bench_dir / "arms" / name)
+
+
+@task(name="heat_maps", **_NO_CACHE)
+def heat_maps(bench_dir: str, arm_name: str) -> dict:
+    """Per-vertex error (cm) of X' for the first eval scan, re-registered with each round's model of the arm."""
+    from bliss_core.metrics import per_vertex_error_cm
+    from bliss_core.report import render_error_maps
+    from bliss_core.synth import load_truth
+    from bliss_core.workspace import load_scan
+    from tasks._common import round_model_of
+
+    bench = Path(bench_dir)
+    ws = _arm_ws(bench, arm_name)
+    done = completed_rounds(ws)
+    evals = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
+    scan_id = sorted(evals["scan_id"])[0]
+    truth = load_truth(ws.truth_dir / f"{scan_id}.npz")["canonical_verts"].astype(np.float64)
+    points = load_scan(ws, scan_id).points
+    verts, errors, rows = {}, {}, []
+    for n in done:
+        model = round_model_of(ws, n)
+        with worker_threads(1):
+            reg = register_points(model, points)
+        if n == done[0]:
+            verts["round 1, X0 (PCA only)"] = reg.x0
+            errors["round 1, X0 (PCA only)"] = per_vertex_error_cm(reg.x0, truth)
+        key = f"round {n}, X'"
+        verts[key], errors[key] = reg.verts, per_vertex_error_cm(reg.verts, truth)
+        rows.append(dict(round=n, scan_id=scan_id, v2v_cm=float(errors[key].mean()),
+                         vertex_error_cm=errors[key].astype(np.float32)))
+    faces = round_model_of(ws, done[-1]).template.faces
+    _write_png(render_error_maps(verts, errors, faces, title=f"{arm_name}: per-vertex error of eval scan {scan_id}"),
+               bench / "fig3_heatmaps.png")
+    _write_parquet(pd.DataFrame(rows), bench / "heatmaps.parquet")
+    return dict(scan_id=scan_id, rounds=done)
+
+
+@task(name="peer_and_speed", **_NO_CACHE)
+def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_points: int | None,
+                   peer_steps: tuple | None = None) -> str:
+    """For the first eval scans: BLiSS (the arm's last round) timed per stage, and trimesh's nricp_amberg from
+    BLiSS's projection (the same posed X0); v2v / v2p (cm) of both, canonical and posed. One row per scan in
+    peer.parquet (scans already there are skipped)."""
+    from bliss_core.metrics import v2p_cm, v2v_cm
+    from bliss_core.peers import NricpConfig, register_nricp
+    from bliss_core.synth import load_truth
+    from bliss_core.workspace import load_scan
+    from tasks._common import round_model_of
+
+    bench = Path(bench_dir)
+    ws = _arm_ws(bench, arm_name)
+    last = completed_rounds(ws)[-1]
+    model = round_model_of(ws, last)
+    faces = model.template.faces
+    evals = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
+    ids = sorted(set(evals["scan_id"]))[:n_scans]
+    path = bench / "peer.parquet"
+    old = pd.read_parquet(path) if path.is_file() else pd.DataFrame(columns=["scan_id"])
+    rows = old.to_dict("records")
+    log = get_run_logger()
+    for scan_id in ids:
+        if scan_id in set(old["scan_id"]):
+            continue
+        truth = load_truth(ws.truth_dir / f"{scan_id}.npz")
+        canon, posed_truth = truth["canonical_verts"].astype(np.float64), truth["posed_verts"].astype(np.float64)
+        points = load_scan(ws, scan_id).points
+        with worker_threads(1):
+            reg = register_points(model, points)
+            t = time.perf_counter()
+            score_registration(reg.posed, points, threads=1)
+            seconds_score = time.perf_counter() - t
+            peer = register_nricp(model.template, reg.x0, reg.pose, points, NricpConfig(scan_points=peer_points,
+                                                                                 steps=peer_steps))
+        rows.append(dict(scan_id=scan_id, round=last, n_points=len(points),
+                         bliss_v2v_cm=v2v_cm(reg.verts, canon), bliss_v2p_cm=v2p_cm(reg.verts, canon, faces),
+                         bliss_posed_v2v_cm=v2v_cm(reg.posed, posed_truth),
+                         peer_v2v_cm=v2v_cm(peer.canonical, canon), peer_v2p_cm=v2p_cm(peer.canonical, canon, faces),
+                         peer_posed_v2v_cm=v2v_cm(peer.posed, posed_truth),
+                         seconds_projection=reg.seconds_fit, seconds_njf=reg.seconds_njf, seconds_score=seconds_score,
+                         seconds_bliss=reg.seconds_fit + reg.seconds_njf + seconds_score, seconds_peer=peer.seconds))
+        log.info(f"peer on {scan_id}: BLiSS v2v {rows[-1]['bliss_v2v_cm']:.2f} cm in {rows[-1]['seconds_bliss']:.1f} s, "
+                 f"nricp_amberg {rows[-1]['peer_v2v_cm']:.2f} cm in {peer.seconds:.1f} s")
+        _write_parquet(pd.DataFrame(rows), path)  # after each scan: an interrupted run keeps what is done
+    return str(path)
+
+
+@task(name="diversity_and_modes", **_NO_CACHE)
+def diversity_and_modes(bench_dir: str, source: str, arm_name: str, n_pool: int, n_samples: int) -> dict:
+    """Table 4 analogue (FPS diversity of BLiSS's first and last shape spaces and of a PCA of all the ground
+    truth) and the shape modes picture of the last space."""
+    from bliss_core.diversity import diversity_table
+    from bliss_core.report import render_shape_modes
+    from bliss_core.shape_space import fit_shape_space, load_shape_space
+    from bliss_core.synth import load_truth
+    from tasks._common import template_of
+
+    bench = Path(bench_dir)
+    ws = _arm_ws(bench, arm_name)
+    done = completed_rounds(ws)
+    first = load_shape_space(RoundPaths(ws.rounds_dir, done[0]).pca)
+    last = load_shape_space(RoundPaths(ws.rounds_dir, done[-1]).pca)
+    src = Workspace.open(source)
+    truth = np.stack([load_truth(p)["canonical_verts"] for p in sorted(src.truth_dir.glob("*.npz"))])
+    gt = fit_shape_space(truth.astype(np.float64), k=last.n_components)
+    spaces = {f"BLiSS round {done[0]} (manual R_PCA, {first.n_train})": first,
+              f"BLiSS round {done[-1]} ({last.n_train} registrations)": last,
+              f"PCA of all ground truth ({gt.n_train})": gt}
+    div = diversity_table(spaces, n_pool=n_pool, n_samples=n_samples)
+    rows = [dict(space=a, **{f"to {b}": d for b, d in row.items()}) for a, row in div["distance_cm"].items()]
+    _write_parquet(pd.DataFrame(rows), bench / "table4_diversity.parquet")
+    faces = template_of(ws, done[-1]).faces
+    _write_png(render_shape_modes(last.mean, last.components, last.stddev, faces,
+                                  title=f"{arm_name}, round {done[-1]}: mean +- 2 sd along the top 3 components"),
+               bench / "fig5_shape_modes.png")
+    return dict(rows=rows, n_pool=n_pool, n_samples=n_samples)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The report
+
+
+def machine() -> dict:
+    """What ran it: CPU model, cores, load average, Python / torch versions, commit."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        commit = subprocess.run(["git", "-C", str(PROJECT_ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(PROJECT_ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = "", ""
+    import torch
+
+    return dict(cpu=cpu, cores=os.cpu_count(), load_average=[round(x, 2) for x in os.getloadavg()],
+                python=platform.python_version(), torch=torch.__version__,
+                commit=(commit + (" (with uncommitted changes)" if dirty else "")) or "unknown", date=_now())
+
+
+def _ratio(a, b) -> float:
+    return a / b if b and math.isfinite(a) and math.isfinite(b) else math.nan
+
+
+def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame) -> list[dict]:
+    """The paper's ratios as targets: met or missed, with the measured value."""
+    out = []
+
+    def add(target, value, met, note=""):
+        out.append(dict(target=target, measured=value, met=bool(met) if met is not None else None, note=note))
+
+    full, bliss = t2.get("full_annotation", {}).get("v2v_cm", math.nan), t2.get("pca_njf", {}).get("v2v_cm", math.nan)
+    r = _ratio(bliss, full)
+    add("BLiSS PCA + NJF within 5 % of FULL ANNOTATION (v2v ratio <= 1.05)", r, r <= 1.05 if math.isfinite(r) else None)
+    for name in ("baseline_displacement", "baseline_edge"):
+        r = _ratio(t2.get(name, {}).get("v2v_cm", math.nan), bliss)
+        add(f"{ARM_TITLES[name]} at least 2x worse than BLiSS (v2v ratio >= 2)", r, r >= 2 if math.isfinite(r) else None)
+    po = rounds[rounds["arm"] == "pca_only"].sort_values("round")["v2v_pca_cm"].to_numpy()
+    improving = len(po) >= 2 and bool(np.all(np.diff(po) < 0))
+    add("PCA only improving round over round (eval v2v per round)", " -> ".join(f"{v:.3f}" for v in po) or "n/a",
+        improving if len(po) >= 2 else None)
+    if len(peer):
+        r = _ratio(float(peer["peer_v2v_cm"].mean()), float(peer["bliss_v2v_cm"].mean()))
+        add("BLiSS ahead of trimesh nricp_amberg in v2v (peer / BLiSS > 1)", r, r > 1 if math.isfinite(r) else None)
+        r = _ratio(float(peer["seconds_peer"].median()), float(peer["seconds_bliss"].median()))
+        add("BLiSS at least 5x faster per scan than the peer (median seconds ratio >= 5)", r,
+            r >= 5 if math.isfinite(r) else None, "peer seconds exclude the projection it starts from")
+    return out
+
+
+def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm], source: str,
+                 heat: dict | None, diversity: dict | None) -> Path:
+    """report.md and the figures and tables that come from the arms' tables."""
+    from bliss_core.report import markdown_table, render_histograms, render_lines
+
+    done = _finished_arms(bench_dir, arms)
+    rounds, evals, scores = _arm_tables(bench_dir, done)
+    md = [f"# BLiSS benchmark ({scale_name} scale)", ""]
+    mach = machine()
+    md += [f"- date: {mach['date']}; commit {mach['commit']}",
+           f"- machine: {mach['cpu']}, {mach['cores']} cores, load average {mach['load_average']} at the end; "
+           f"Python {mach['python']}, torch {mach['torch']}",
+           f"- collection: {source}",
+           f"- arms finished: {', '.join(a.name for a in done) or 'none'}"
+           + (f"; not finished: {', '.join(a.name for a in arms if a not in done)}" if len(done) < len(arms) else ""),
+           f"- settings: {json.dumps(scale.config) if scale.config else 'BlissConfig defaults'}; rounds {scale.rounds} "
+           f"(main arms), {scale.side_rounds} (baselines, label efficiency)", ""]
+    write_json(bench_dir / "machine.json", mach)
+    if rounds.empty:
+        md.append("No arm has finished yet.")
+        path = bench_dir / "report.md"
+        path.write_text("\n".join(md) + "\n")
+        return path
+    _write_parquet(rounds, bench_dir / "rounds.parquet")
+    _write_parquet(evals, bench_dir / "evaluations.parquet")
+
+    # Table 2
+    t2 = table2_rows(done, rounds, evals)
+    _write_parquet(pd.DataFrame(t2), bench_dir / "table2.parquet")
+    full = next((r["v2v_cm"] for r in t2 if r["arm"] == "full_annotation"), math.nan)
+    for r in t2:
+        r["vs_full"] = _ratio(r["v2v_cm"], full)
+    md += ["## Table 2 analogue: v2v and v2p (cm) on R_EVAL", "",
+           "Last round of each arm; PCA only is scored on X0, the others on X' (the deformer's output). "
+           "|R_PCA| at the start and after the last round's acceptances. Arms run different numbers of rounds "
+           "(see the scale), so the last column compares every arm after its first round.", "",
+           markdown_table(t2, ["method", "rounds", "n_pca_start", "n_pca_final", "n_deform", "n_eval", "n_u", "v2v_cm",
+                               "v2v_median_cm", "v2p_cm", "vs_full", "v2v_round1_cm"],
+                          ["method", "rounds", "R_PCA start", "R_PCA end", "R_DEFORM", "R_EVAL", "U", "v2v mean",
+                           "v2v median", "v2p mean", "v2v / FULL", "v2v mean, round 1"]),
+           "", "Paper (CAESAR, 429 registrations): FULL 0.87, BASELINE 1 3.11, BASELINE 2 3.26, PCA only 1.31, "
+           "PCA + NJF 0.90 cm.", ""]
+
+    # rounds of every arm
+    md += ["## Rounds of every arm", "",
+           markdown_table(rounds.sort_values(["arm", "round"]).to_dict("records"),
+                          ["arm", "round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_pca_cm", "v2v_njf_cm",
+                           "seconds_total"]), ""]
+
+    # Figure 3
+    main = next((a.name for a in done if a.name == "pca_njf"), done[0].name)
+    panels = {}
+    for n in sorted(evals.loc[evals["arm"] == main, "round"].unique()):
+        e = evals[(evals["arm"] == main) & (evals["round"] == n)]
+        panels[f"round {n}"] = {"PCA only (X0)": e["v2v_pca_cm"].tolist(), "PCA + NJF (X')": e["v2v_njf_cm"].tolist()}
+    _write_png(render_histograms(panels, xlabel="eval v2v (cm)", title=f"{main}: eval v2v per round"),
+               bench_dir / "fig3_histograms.png")
+    md += ["## Figure 3 analogue", "", f"Eval v2v per round ({main}):", "", "![histograms](fig3_histograms.png)", ""]
+    if heat:
+        md += [f"Per-vertex error of eval scan {heat['scan_id']} over rounds (front above, back below):", "",
+               "![heat maps](fig3_heatmaps.png)", ""]
+
+    # Table 4 and modes
+    if diversity:
+        md += ["## Table 4 analogue: diversity", "",
+               f"Farthest-point sampling of {diversity['n_samples']} shapes from {diversity['n_pool']} random ones "
+               "(z ~ N(0, I)) of each space; mean distance (RMS vertex distance, cm) from each row's samples to the "
+               "nearest sample of each column's space (own space: nearest other sample).", "",
+               markdown_table(diversity["rows"]), "",
+               "## Shape modes (Figure 5 analogue)", "", "![shape modes](fig5_shape_modes.png)", ""]
+
+    # peer
+    peer_path = bench_dir / "peer.parquet"
+    peer = pd.read_parquet(peer_path) if peer_path.is_file() else pd.DataFrame()
+    if len(peer):
+        summary = [dict(method=f"BLiSS PCA + NJF (round {int(peer['round'].iloc[0])})", v2v_cm=peer["bliss_v2v_cm"].mean(),
+                        v2p_cm=peer["bliss_v2p_cm"].mean(), posed_v2v_cm=peer["bliss_posed_v2v_cm"].mean(),
+                        seconds=peer["seconds_bliss"].median()),
+                   dict(method="trimesh nricp_amberg from the same projection", v2v_cm=peer["peer_v2v_cm"].mean(),
+                        v2p_cm=peer["peer_v2p_cm"].mean(), posed_v2v_cm=peer["peer_posed_v2v_cm"].mean(),
+                        seconds=peer["seconds_peer"].median())]
+        md += ["## Peer: trimesh nricp_amberg", "",
+               f"{len(peer)} eval scans. The peer deforms BLiSS's posed X0 (the same starting alignment) onto "
+               f"{scale.peer_points or 'all'} scan points (`use_faces=False`); its canonical result is un-posed with "
+               "X0's skinning transforms. Seconds: BLiSS per scan = projection + NJF + score (median); peer = "
+               "nricp_amberg alone (median), on top of the projection it starts from.", "",
+               markdown_table(summary, ["method", "v2v_cm", "v2p_cm", "posed_v2v_cm", "seconds"],
+                              ["method", "v2v (cm)", "v2p (cm)", "posed v2v (cm)", "s / scan"]), ""]
+
+    # label efficiency
+    label = [a for a in done if a.setup == "label" or a.name == "pca_njf"]
+    series, rows = {}, []
+    for a in sorted(label, key=lambda a: a.fraction):
+        r = rounds[rounds["arm"] == a.name].sort_values("round")
+        series[f"{a.name} (start {int(r['n_pca'].iloc[0])} + {int(r['n_deform'].iloc[0])})"] = (
+            r["round"].tolist(), r["v2v_njf_cm"].tolist())
+        rows += [dict(arm=a.name, start=f"{int(r['n_pca'].iloc[0])} + {int(r['n_deform'].iloc[0])}", round=int(x.round),
+                      n_pca=int(x.n_pca), v2v_njf_cm=x.v2v_njf_cm, v2v_pca_cm=x.v2v_pca_cm) for x in r.itertuples()]
+    if rows:
+        _write_parquet(pd.DataFrame(rows), bench_dir / "label_efficiency.parquet")
+        _write_png(render_lines(series, xlabel="round", ylabel="eval v2v, PCA + NJF (cm)",
+                                title="label efficiency: fewer starting registrations"),
+                   bench_dir / "label_efficiency.png")
+        md += ["## Label efficiency", "",
+               "BLiSS PCA + NJF started from fewer manual registrations (the rest join U; k lowered to |R_PCA| - 1 "
+               "where needed).", "", markdown_table(rows), "", "![label efficiency](label_efficiency.png)", ""]
+
+    # speed
+    speed = []
+    if len(peer):
+        for col, what in (("seconds_projection", "projection g (pose + shape fit)"), ("seconds_njf", "NJF inference"),
+                          ("seconds_score", "scoring (Chamfer)"), ("seconds_bliss", "per scan total (g + f + score)")):
+            speed.append(dict(stage=what, median_s=float(peer[col].median()), n=len(peer), source="peer.parquet"))
+    main_rounds = rounds[rounds["arm"] == main]
+    speed.append(dict(stage="PCA rebuild per round", median_s=float(main_rounds["seconds_pca"].median()),
+                      n=len(main_rounds), source=f"{main} rounds"))
+    speed.append(dict(stage="NJF retrain per round (training only)",
+                      median_s=float(main_rounds["seconds_njf_train"].median()), n=len(main_rounds),
+                      source=f"{main} njf.json"))
+    speed.append(dict(stage="R_DEFORM fits + NJF retrain per round", median_s=float(main_rounds["seconds_deform"].median()),
+                      n=len(main_rounds), source=f"{main} rounds"))
+    for a in done:
+        s = scores[scores["arm"] == a.name]
+        if len(s):
+            speed.append(dict(stage=f"per pending scan in the round, register + score ({a.name})",
+                              median_s=float(s["seconds"].median()), n=len(s), source="scores"))
+    _write_parquet(pd.DataFrame(speed), bench_dir / "speed.parquet")
+    # scaling: the register stage of every round against the scans it registered (pending + eval)
+    scal = rounds.assign(n_scans=rounds["n_pending"] + [int(((evals["arm"] == a) & (evals["round"] == n)).sum())
+                                                      for a, n in zip(rounds["arm"], rounds["round"])])
+    scal = scal[["arm", "round", "n_scans", "seconds_register"]].sort_values(["arm", "round"])
+    _write_parquet(scal, bench_dir / "scaling.parquet")
+    fam = scal[scal["arm"].isin([a.name for a in done if a.setup != "full" and not a.name.startswith("baseline")
+                                 and not a.uses_x0])]
+    slope = math.nan
+    if fam["n_scans"].nunique() >= 2:
+        slope, intercept = np.polyfit(fam["n_scans"].astype(float), fam["seconds_register"].astype(float), 1)
+    _write_png(render_lines({a: (g["n_scans"].tolist(), g["seconds_register"].tolist()) for a, g in scal.groupby("arm")},
+                            xlabel="scans registered in the round (pending + eval)", ylabel="seconds, register stage",
+                            title="round cost against scans"), bench_dir / "scaling.png")
+    md += ["## Speed", "", f"Machine: {mach['cpu']}, {mach['cores']} cores (shared), load average {mach['load_average']}.",
+           "", markdown_table(speed, ["stage", "median_s", "n", "source"], ["stage", "median (s)", "n", "from"]), "",
+           f"Register stage of a round against the scans it registered ({scal['n_scans'].nunique()} sizes); "
+           f"NJF arms' least-squares slope: {slope:.2f} s per scan." if math.isfinite(slope) else
+           f"Register stage of a round against the scans it registered ({scal['n_scans'].nunique()} sizes).", "",
+           markdown_table(scal.to_dict("records")), "", "![scaling](scaling.png)", ""]
+    overhead = default_data_root() / "benchmarks" / "prefect_overhead.json"
+    if overhead.is_file():
+        data = json.loads(overhead.read_text())
+        quoted = {k: data[k] for k in ("machine", "date", "preset", "task_runner", "task_runs", "server_start_s",
+                                       "per_task_run", "shares", "load_average") if k in data}
+        if "medians" in data:  # wall-time medians of the plain and the flow runs
+            quoted["median_wall_s"] = {k: v.get("wall_s") for k, v in data["medians"].items()}
+        md += [f"Prefect's overhead, quoted from {overhead} (the whole file has every run):", "", "```json",
+               json.dumps(quoted or data, indent=1)[:3000], "```", ""]
+    else:
+        md += [f"Prefect's overhead: {overhead} is not there (benchmarks/bm_round.py writes it).", ""]
+
+    # targets
+    tg = targets({r["arm"]: r for r in t2}, rounds, peer)
+    _write_parquet(pd.DataFrame([dict(t, measured=str(t["measured"])) for t in tg]), bench_dir / "targets.parquet")
+    md += ["## The paper's targets", "",
+           markdown_table([dict(t, met="n/a" if t["met"] is None else ("met" if t["met"] else "missed")) for t in tg],
+                          ["target", "measured", "met", "note"]), ""]
+    path = bench_dir / "report.md"
+    with tables.atomic_open(path) as f:
+        f.write(("\n".join(md) + "\n").encode())
+    return path
+
+
+# ----------------------------------------------------------------------------------------------------
+# The flow
+
+
+@flow(name="benchmark")
+def benchmark(workspace: str, scale: str = "small", arms: list[str] | None = None, report_only: bool = False,
+              config: dict | None = None, template: str | None = None) -> dict:
+    """Run the benchmark arms on the synthetic collection in `workspace` (finished arms are skipped) and write
+    WORKSPACE/reports/benchmark/report.md with its figures and tables. arms: a subset of the arm names;
+    report_only: no arm is run, the report covers the finished ones; config: BlissConfig settings over the
+    scale's (e.g. max_workers, task_runner)."""
+    if scale not in SCALES:
+        raise ConfigError(f"unknown benchmark scale {scale!r}; choose one of {', '.join(SCALES)}")
+    sc = SCALES[scale]
+    if config:
+        sc = replace(sc, config={**sc.config, **config})
+    BlissConfig.coerce(sc.config)  # bad settings fail here
+    log = get_run_logger()
+    ws = Workspace.open(workspace)
+    if not any(ws.truth_dir.glob("*.npz")):
+        raise WorkspaceError(f"{ws.root} has no ground truth (truth/*.npz): the benchmark needs a synthetic collection; "
+                             f"make one with `bliss synth WORKSPACE --preset {PRESET_OF[scale]}`")
+    bench = ws.reports_dir / "benchmark"
+    bench.mkdir(parents=True, exist_ok=True)
+    all_arms = arms_of(sc)
+    names = [a.name for a in all_arms]
+    unknown = sorted(set(arms or []) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown benchmark arm(s) {unknown}; known: {names}")
+    chosen = [a for a in all_arms if not arms or a.name in arms]
+    template = resolve_template(template)
+    t0 = time.perf_counter()
+    ran = []
+    if not report_only:
+        for arm in chosen:
+            ran.append(run_arm(str(ws.root), bench, arm, sc.config, template))
+    done = {a.name for a in _finished_arms(bench, all_arms)}
+    main = "pca_njf" if "pca_njf" in done else None
+    heat = div = None
+    if main:
+        heat = heat_maps(str(bench), main)
+        peer_and_speed(str(bench), main, sc.peer_scans, sc.peer_points, sc.peer_steps)
+        div = diversity_and_modes(str(bench), str(ws.root), main, sc.diversity_pool, sc.diversity_samples)
+    report = write_report(bench, scale, sc, all_arms, str(ws.root), heat, div)
+    create_markdown_artifact(markdown=report.read_text()[:60000], key=artifact_key(ws, "benchmark"),
+                             description=f"BLiSS benchmark ({scale}) of {ws.root}")
+    log.info(f"benchmark ({scale}) of {ws.root}: {len(done)} of {len(all_arms)} arms finished, report {report} "
+             f"({time.perf_counter() - t0:.0f} s)")
+    return dict(report=str(report), arms_finished=sorted(done), ran=ran, seconds=time.perf_counter() - t0)

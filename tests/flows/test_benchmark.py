@@ -1,0 +1,120 @@
+"""`benchmark` on the tiny preset: every arm runs, the report and its figures and tables are produced, and a
+rerun skips the finished arms. Structure and numbers present, not their values (tiny is far too small)."""
+
+import math
+import shutil
+
+import pandas as pd
+import pytest
+
+from bliss_core.errors import ConfigError
+from bliss_core.registration import read_json
+
+pytestmark = pytest.mark.usefixtures("prefect_harness")
+
+FIGURES = ("fig3_histograms.png", "fig3_heatmaps.png", "fig5_shape_modes.png", "label_efficiency.png", "scaling.png")
+TABLES = ("table2.parquet", "rounds.parquet", "evaluations.parquet", "table4_diversity.parquet", "peer.parquet",
+          "speed.parquet", "scaling.parquet", "label_efficiency.parquet", "heatmaps.parquet", "targets.parquet")
+ARMS = ("pca_njf", "full_annotation", "pca_only", "baseline_displacement", "baseline_edge", "label_50")
+
+
+@pytest.fixture(scope="module")
+def benchmarked(tiny_workspace, tmp_path_factory):
+    from flows.benchmark import benchmark
+
+    ws = tmp_path_factory.mktemp("bench") / "ws"
+    shutil.copytree(tiny_workspace[0], ws)
+    return ws, benchmark(str(ws), scale="tiny")
+
+
+def test_every_arm_runs_and_the_report_has_its_sections(benchmarked):
+    ws, result = benchmarked
+    bench = ws / "reports" / "benchmark"
+    assert sorted(result["arms_finished"]) == sorted(ARMS)
+    for name in FIGURES:
+        assert (bench / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    for name in TABLES:
+        assert len(pd.read_parquet(bench / name)) > 0, name
+    text = (bench / "report.md").read_text()
+    for heading in ("Table 2 analogue", "Figure 3 analogue", "Table 4 analogue", "Shape modes", "Peer: trimesh",
+                    "Label efficiency", "Speed", "The paper's targets"):
+        assert f"## {heading}" in text, heading
+    assert "prefect_overhead.json" in text  # quoted, or said to be missing
+
+
+def test_table2_has_every_method_with_set_sizes_and_finite_errors(benchmarked):
+    ws, _ = benchmarked
+    t2 = pd.read_parquet(ws / "reports" / "benchmark" / "table2.parquet").set_index("arm")
+    assert set(t2.index) == set(ARMS)
+    assert (t2["n_eval"] == 4).all()  # the tiny preset's eval split, for every arm
+    assert t2.loc["pca_njf", "n_pca_start"] == 12 and t2.loc["pca_njf", "n_deform"] == 4
+    assert t2.loc["pca_njf", "n_u"] == 6
+    # FULL ANNOTATION: the 6 unregistered scans registered by hand, split between R_PCA and R_DEFORM
+    assert t2.loc["full_annotation", "n_pca_start"] == 15 and t2.loc["full_annotation", "n_deform"] == 7
+    assert t2.loc["full_annotation", "n_u"] == 0
+    # 50 %: 6 + 2 manual registrations, the other 8 join U
+    assert t2.loc["label_50", "n_pca_start"] == 6 and t2.loc["label_50", "n_u"] == 14
+    assert t2.loc["pca_njf", "rounds"] == 2 and t2.loc["baseline_edge", "rounds"] == 1
+    for col in ("v2v_cm", "v2v_median_cm", "v2p_cm"):
+        assert t2[col].map(math.isfinite).all() and (t2[col] > 0).all(), col
+
+
+def test_baseline_arms_train_no_njf_and_record_their_deformer(benchmarked):
+    ws, _ = benchmarked
+    arms = ws / "reports" / "benchmark" / "arms"
+    for name, deformer in (("baseline_displacement", "displacement"), ("baseline_edge", "edge")):
+        info = read_json(arms / name / "rounds" / "001" / "round.json")
+        assert info["config"]["deformer"] == deformer and info["config"]["use_njf"] is True
+        assert not (arms / name / "rounds" / "001" / "njf.safetensors").exists()
+        assert read_json(arms / name / "rounds" / "001" / "model.json")["njf_version"] is None
+    assert (arms / "pca_njf" / "rounds" / "001" / "njf.safetensors").is_file()
+    # the baselines move X' off X0: their eval X' differs from the PCA fit
+    evals = pd.read_parquet(ws / "reports" / "benchmark" / "evaluations.parquet")
+    base = evals[evals["arm"] == "baseline_edge"]
+    assert (base["v2v_njf_cm"] != base["v2v_pca_cm"]).all()
+
+
+def test_peer_speed_diversity_and_targets_have_numbers(benchmarked):
+    ws, _ = benchmarked
+    bench = ws / "reports" / "benchmark"
+    peer = pd.read_parquet(bench / "peer.parquet")
+    for col in ("bliss_v2v_cm", "peer_v2v_cm", "peer_v2p_cm", "seconds_bliss", "seconds_peer", "seconds_projection"):
+        assert peer[col].map(math.isfinite).all() and (peer[col] > 0).all(), col
+    div = pd.read_parquet(bench / "table4_diversity.parquet").set_index("space")
+    assert div.shape == (3, 3) and (div.to_numpy() > 0).all()
+    speed = pd.read_parquet(bench / "speed.parquet")
+    assert {"projection g (pose + shape fit)", "NJF inference", "PCA rebuild per round"} <= set(speed["stage"])
+    assert speed["median_s"].map(math.isfinite).all()
+    assert pd.read_parquet(bench / "scaling.parquet")["n_scans"].nunique() >= 3
+    targets = pd.read_parquet(bench / "targets.parquet")
+    assert len(targets) == 6 and targets["target"].str.contains("FULL ANNOTATION").any()
+
+
+def test_a_rerun_skips_the_finished_arms(benchmarked):
+    from flows.benchmark import benchmark
+
+    ws, _ = benchmarked
+    again = benchmark(str(ws), scale="tiny", arms=["pca_only", "baseline_edge"])
+    assert [r["arm"] for r in again["ran"]] == ["pca_only", "baseline_edge"]
+    assert all(r["skipped"] for r in again["ran"])
+
+
+def test_bad_requests_are_refused(benchmarked):
+    from flows.benchmark import benchmark
+
+    ws, _ = benchmarked
+    with pytest.raises(ConfigError, match="unknown benchmark arm"):
+        benchmark(str(ws), scale="tiny", arms=["nope"])
+    with pytest.raises(ConfigError, match="unknown benchmark scale"):
+        benchmark(str(ws), scale="huge")
+
+
+def test_the_deformer_setting_is_validated_and_keyed():
+    from bliss_core.registration import BlissConfig
+
+    with pytest.raises(ConfigError, match="deformer must be one of"):
+        BlissConfig(deformer="cpd")
+    njf, edge = BlissConfig(), BlissConfig(deformer="edge")
+    assert njf.trains_njf and not edge.trains_njf and not BlissConfig(use_njf=False).trains_njf
+    assert len({njf.digest(), edge.digest(), BlissConfig(deformer="displacement").digest()}) == 3
+    assert BlissConfig.from_dict(edge.to_dict()) == edge

@@ -7,7 +7,6 @@ import math
 import os
 import re
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +58,31 @@ def make_task_runner(cfg: BlissConfig):
     from prefect.task_runners import ThreadPoolTaskRunner
 
     return ThreadPoolTaskRunner(max_workers=cfg.workers)
+
+
+EMBEDDED_SERVER_SETTINGS = {
+    "PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED": "false",  # automations (triggers and their actions)
+    "PREFECT_SERVER_SERVICES_EVENT_PERSISTER_ENABLED": "false",  # the UI's event feed
+    "PREFECT_API_EVENTS_STREAM_OUT_ENABLED": "false",  # live event stream to outside subscribers
+    "PREFECT_SERVER_LOGS_STREAM_OUT_ENABLED": "false",  # live log stream to outside subscribers
+}
+"""Services of Prefect's temporary local server that serve only a UI, automations or outside subscribers, none
+of which the temporary server has. Flow and task runs, their states, logs and artifacts are still recorded (in
+$PREFECT_HOME/prefect.db, which a later `prefect server start` shows). They cost the server about a quarter of its
+CPU per task run (benchmarks/bm_round.py), on the cores the scans are registered on."""
+
+
+def configure_embedded_server() -> bool:
+    """Before the first flow run of a process: with no PREFECT_API_URL (the embedded default, a temporary local
+    server), switch off EMBEDDED_SERVER_SETTINGS' services (a setting already in the environment wins). With a
+    Prefect server of your own nothing changes. Returns whether the embedded settings apply."""
+    from prefect.settings import PREFECT_API_URL
+
+    if PREFECT_API_URL.value():
+        return False
+    for name, value in EMBEDDED_SERVER_SETTINGS.items():
+        os.environ.setdefault(name, value)
+    return True
 
 
 def current_api_url() -> str | None:
@@ -136,13 +160,15 @@ def png_data_url(png: bytes) -> str:
 
 
 class Progress:
-    """A Prefect progress artifact updated as work items finish (at most every `interval` seconds)."""
+    """A Prefect progress artifact updated as work items finish: at every `percent` % of the total and at the
+    end (each update is a call to the API, so not one per item)."""
 
-    def __init__(self, key: str, total: int, description: str, interval: float = 1.0):
+    def __init__(self, key: str, total: int, description: str, percent: float = 5.0):
         from prefect.artifacts import create_progress_artifact
 
-        self.total, self.done, self.interval, self.description = max(total, 1), 0, interval, description
-        self._last = 0.0
+        self.total, self.done, self.description = max(total, 1), 0, description
+        self.every = max(1, math.ceil(self.total * percent / 100))  # items between updates
+        self._shown = 0
         self._lock = threading.Lock()
         self.id = create_progress_artifact(progress=0.0, key=key, description=description)
 
@@ -151,9 +177,8 @@ class Progress:
 
         with self._lock:
             self.done += n
-            now = time.monotonic()
-            if self.done >= self.total or now - self._last >= self.interval:
-                self._last = now
+            if self.done >= self.total or self.done - self._shown >= self.every:
+                self._shown = self.done
                 update_progress_artifact(self.id, progress=100.0 * self.done / self.total,
                                          description=f"{self.description}: {self.done} of {self.total}")
 

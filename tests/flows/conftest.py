@@ -25,7 +25,7 @@ TIMING_COLUMNS = ("seconds", "seconds_pca", "seconds_deform", "seconds_register"
 def prefect_harness():
     from prefect.testing.utilities import prefect_test_harness
 
-    with prefect_test_harness(server_startup_timeout=120):
+    with prefect_test_harness(server_startup_timeout=300):  # a busy shared machine starts it slowly
         yield
 
 

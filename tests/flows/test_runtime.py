@@ -1,0 +1,56 @@
+"""What the flows share (flows/_runtime.py): the embedded server's settings and the progress artifact."""
+
+import os
+
+import pytest
+
+from flows._runtime import EMBEDDED_SERVER_SETTINGS, Progress, configure_embedded_server
+
+
+@pytest.fixture
+def clean_env(monkeypatch):
+    for name in EMBEDDED_SERVER_SETTINGS:
+        monkeypatch.delenv(name, raising=False)
+    return monkeypatch
+
+
+def test_embedded_default_switches_off_the_ui_only_services(clean_env):
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    clean_env.setenv("PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED", "true")  # the user's own choice wins
+    with temporary_settings(restore_defaults={PREFECT_API_URL}):
+        assert PREFECT_API_URL.value() is None
+        assert configure_embedded_server() is True
+    assert os.environ["PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED"] == "true"
+    for name, value in EMBEDDED_SERVER_SETTINGS.items():
+        if name != "PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED":
+            assert os.environ[name] == value == "false"
+
+
+def test_a_server_of_ones_own_is_left_as_it_is(prefect_harness, clean_env):  # noqa: ARG001 - sets PREFECT_API_URL
+    assert configure_embedded_server() is False
+    assert not any(name in os.environ for name in EMBEDDED_SERVER_SETTINGS)
+
+
+def test_progress_updates_every_five_percent_and_ends_at_100(prefect_harness, monkeypatch):  # noqa: ARG001
+    import prefect.artifacts
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactCollectionFilter, ArtifactCollectionFilterKey
+
+    calls = []
+    real = prefect.artifacts.update_progress_artifact
+
+    def recorded(artifact_id, progress, **kwargs):  # the real update, counted
+        calls.append(progress)
+        return real(artifact_id, progress=progress, **kwargs)
+
+    monkeypatch.setattr(prefect.artifacts, "update_progress_artifact", recorded)
+    progress = Progress("runtime-test-progress", 130, "scans registered")
+    for _ in range(130):
+        progress.step()
+    assert progress.every == 7 and len(calls) == 19  # at 7, 14, ..., 126, then the end
+    assert calls[-1] == 100.0 and calls == sorted(calls)
+    with get_client(sync_client=True) as client:
+        found = client.read_latest_artifacts(artifact_filter=ArtifactCollectionFilter(
+            key=ArtifactCollectionFilterKey(any_=["runtime-test-progress"])))
+    assert len(found) == 1 and float(found[0].data) == 100.0

@@ -18,17 +18,24 @@ where it was, with move=False), and every file that entered the workspace has a 
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import json
 import os
 import re
 import shutil
+import time
 import unicodedata
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX
+    fcntl = None
 
 from . import tables
 from .errors import ConfigError, ScanError, WorkspaceError
@@ -165,6 +172,79 @@ def inbox_files(ws: Workspace) -> list[Path]:
         p for p in ws.inbox_dir.iterdir()
         if p.is_file() and not p.name.startswith(".") and not p.name.lower().endswith(_PARTIAL_SUFFIXES)
     )
+
+
+def ready_inbox_files(ws: Workspace, settle_seconds: float, now: float | None = None) -> tuple[list[Path], list[Path]]:
+    """(ready, waiting): inbox files that are complete, and those still being written.
+
+    A file is complete when it has no partial suffix (.part, .tmp...: an uploader that renames its file
+    when done is picked up at once) and was last modified at least `settle_seconds` ago (an uploader that
+    writes in place is picked up once it has been quiet that long). `now`: a time.time() value.
+    """
+    if settle_seconds < 0:
+        raise ConfigError(f"settle_seconds must be >= 0, got {settle_seconds}")
+    now = time.time() if now is None else now
+    ready, waiting = [], []
+    for p in inbox_files(ws):
+        try:
+            age = now - p.stat().st_mtime
+        except FileNotFoundError:  # moved away meanwhile
+            continue
+        (ready if age >= settle_seconds else waiting).append(p)
+    if ws.inbox_dir.is_dir():
+        waiting += sorted(p for p in ws.inbox_dir.iterdir()
+                          if p.is_file() and p.name.lower().endswith(_PARTIAL_SUFFIXES))
+    return ready, waiting
+
+
+def return_orphans(ws: Workspace) -> list[Path]:
+    """Move files of scans/ and quarantine/ that have no `scans` row back to the inbox (an ingest killed
+    between moving a file and recording it leaves one), so the next ingest records them; returns their new
+    paths. Call it holding the lock of ingest_files (tables.file_lock(ws.root / 'ingest'))."""
+    known = set(tables.read_table(ws.table_path("scans"), tables.SCANS)["path"])
+    back = []
+    for folder in (ws.scans_dir, ws.quarantine_dir):
+        if not folder.is_dir():
+            continue
+        for p in sorted(folder.iterdir()):
+            if (not p.is_file() or p.name.startswith(".") or p.name.endswith(".reason.txt")
+                    or p.relative_to(ws.root).as_posix() in known):
+                continue
+            dest = ws.inbox_dir / p.name
+            if dest.exists():
+                continue  # a file of that name waits in the inbox: left for a person to sort out
+            ws.inbox_dir.mkdir(exist_ok=True)
+            os.replace(p, dest)
+            Path(f"{p}.reason.txt").unlink(missing_ok=True)  # our own note, rewritten on ingest
+            back.append(dest)
+    return back
+
+
+@contextlib.contextmanager
+def workspace_lock(ws: Workspace, name: str):
+    """Hold `.<name>.lock` in the workspace exclusively, or raise WorkspaceError at once when another
+    process holds it. The lock is an flock: it goes away with its process, so a crash leaves none behind."""
+    path = ws.root / f".{name}.lock"
+    if fcntl is None:  # pragma: no cover
+        yield
+        return
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "another process"
+            raise WorkspaceError(f"another {name} is running on workspace {ws.root} ({holder}; lock {path}); "
+                                 "wait for it to finish") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} since {datetime.now(timezone.utc).isoformat(timespec='seconds')}".encode(), 0)
+        try:
+            yield
+        finally:
+            os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
 
 
 def ingest_files(

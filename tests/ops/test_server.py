@@ -1,0 +1,173 @@
+"""`bliss server`: its settings, basic auth whenever it listens beyond loopback, and PostgreSQL.
+
+The secured server listens on 0.0.0.0 with an auth string and, where Debian's PostgreSQL is installed
+(./run.sh test installs it), keeps its database in a throwaway PostgreSQL cluster started for this module.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import pwd
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from bliss_core.errors import ConfigError
+from bliss_cli import mask_password, server_env
+from tests.conftest import PROJECT
+from tests.ops.conftest import BLISS, Server, base_env, free_port
+
+AUTH = "bliss:a-test-secret"
+
+
+def test_server_settings():
+    env = server_env("127.0.0.1", 4300)
+    assert env["PREFECT_SERVER_API_HOST"] == "127.0.0.1" and env["PREFECT_SERVER_API_PORT"] == "4300"
+    assert env["PREFECT_UI_API_URL"] == "http://127.0.0.1:4300/api"
+    assert "PREFECT_SERVER_API_AUTH_STRING" not in env and "PREFECT_API_DATABASE_CONNECTION_URL" not in env
+    assert env["PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT"] == "false"  # no "Join the community" dialog
+    url = "postgresql+asyncpg://prefect:pw@db:5432/prefect"
+    env = server_env("0.0.0.0", 4200, database_url=url, auth=AUTH, ui_api_url="http://pipeline.example:4200/api")
+    assert env["PREFECT_API_DATABASE_CONNECTION_URL"] == url and env["PREFECT_SERVER_API_AUTH_STRING"] == AUTH
+    assert env["PREFECT_UI_API_URL"] == "http://pipeline.example:4200/api"
+    assert mask_password(url) == "postgresql+asyncpg://prefect:***@db:5432/prefect"
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "10.1.2.3", "prefect.example.org", "::"])
+def test_beyond_loopback_needs_auth(host):
+    with pytest.raises(ConfigError, match="without authentication: pass --auth"):
+        server_env(host, 4200)
+    assert server_env(host, 4200, auth=AUTH)["PREFECT_SERVER_API_AUTH_STRING"] == AUTH
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(auth="no-colon"), "USER:PASSWORD"),
+    (dict(database_url="postgresql://u:hunter2@db/prefect"), r"postgresql\+asyncpg://"),
+    (dict(port=0), "port"),
+])
+def test_bad_settings_are_refused(kwargs, match):
+    with pytest.raises(ConfigError, match=match) as exc:
+        server_env("127.0.0.1", **{"port": 4200, **kwargs})
+    assert "hunter2" not in str(exc.value)  # a password is never printed
+
+
+def test_cli_refuses_an_open_server_without_auth():
+    run = subprocess.run([*BLISS, "server", "--host", "0.0.0.0", "--port", str(free_port())], env=base_env(),
+                         cwd=PROJECT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and "without authentication" in run.stderr
+
+
+# ---- a real server with auth (and PostgreSQL where installed) ----------------------------------------------
+
+def _pg_bin() -> Path | None:
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    return Path(found[-1]).parent if found else None
+
+
+class Postgres:
+    """A throwaway PostgreSQL cluster on a free port (as user postgres when we are root)."""
+
+    def __init__(self, bin_dir: Path):
+        self.bin, self.port = bin_dir, free_port()
+        self.dir = Path(tempfile.mkdtemp(prefix="bliss-pg-"))
+        self.as_user = []
+        if os.geteuid() == 0:
+            shutil.chown(self.dir, "postgres")
+            self.as_user = ["runuser", "-u", "postgres", "--"]
+        self.run("initdb", "-D", str(self.dir / "data"), "-A", "trust", "-U", "prefect")
+        self.run("pg_ctl", "-D", str(self.dir / "data"), "-l", str(self.dir / "log"), "-w", "-o",
+                 f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1", "start")
+        self.run("createdb", "-h", "127.0.0.1", "-p", str(self.port), "-U", "prefect", "prefect")
+        self.url = f"postgresql+asyncpg://prefect:unused-with-trust@127.0.0.1:{self.port}/prefect"
+
+    def run(self, tool: str, *args: str) -> str:
+        out = subprocess.run([*self.as_user, str(self.bin / tool), *args], capture_output=True, text=True,
+                             timeout=120, cwd="/")
+        if out.returncode:
+            raise RuntimeError(f"{tool} failed: {out.stdout[-2000:]} {out.stderr[-2000:]}")
+        return out.stdout
+
+    def sql(self, query: str) -> str:
+        return self.run("psql", "-h", "127.0.0.1", "-p", str(self.port), "-U", "prefect", "-d", "prefect",
+                        "-At", "-c", query).strip()
+
+    def stop(self):
+        try:
+            self.run("pg_ctl", "-D", str(self.dir / "data"), "-m", "fast", "-w", "stop")
+        finally:
+            shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _postgres_usable() -> bool:
+    if _pg_bin() is None:
+        return False
+    if os.geteuid() == 0:
+        try:
+            pwd.getpwnam("postgres")
+        except KeyError:
+            return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def postgres():
+    if not _postgres_usable():
+        yield None
+        return
+    pg = Postgres(_pg_bin())
+    yield pg
+    pg.stop()
+
+
+@pytest.fixture(scope="module")
+def secured(postgres):
+    """`bliss server --host 0.0.0.0 --auth ...`, on PostgreSQL where it is installed."""
+    args = ["--host", "0.0.0.0", "--auth", AUTH]
+    if postgres is not None:
+        args += ["--database-url", postgres.url]
+    server = Server(*args, auth=AUTH)
+    yield server
+    server.stop()
+
+
+def test_requests_without_credentials_are_refused(secured):
+    with secured.client(auth=None) as c:
+        assert c.post("/flows/filter", json={}).status_code == 401
+        assert c.get("/health").status_code == 200  # the health check stays open, for orchestrators
+    with secured.client(auth=("bliss", "wrong")) as c:
+        assert c.post("/flows/filter", json={}).status_code == 401
+    with secured.client() as c:
+        assert c.post("/flows/filter", json={}).status_code == 200
+    assert "basic auth on" in secured.log()
+
+
+def test_a_client_with_the_auth_string_runs_flows(secured):
+    """A flow run from a `bliss`-style client (PREFECT_API_AUTH_STRING) reaches the secured server."""
+    code = ("from prefect import flow\n"
+            "@flow(name='ops-auth-check')\n"
+            "def f():\n    return 42\n"
+            "assert f() == 42\n")
+    run = subprocess.run([sys.executable, "-c", code], env=secured.client_env(), capture_output=True, text=True,
+                         timeout=300, cwd=PROJECT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    runs = secured.flow_runs()
+    assert any(r["state_type"] == "COMPLETED" for r in runs)
+    denied = subprocess.run([sys.executable, "-c", code], env=secured.client_env(PREFECT_API_AUTH_STRING="x:y"),
+                            capture_output=True, text=True, timeout=300, cwd=PROJECT)
+    assert denied.returncode != 0 and "401" in denied.stdout + denied.stderr
+
+
+def test_the_server_keeps_its_database_in_postgresql(secured, postgres):
+    if postgres is None:
+        pytest.skip("Debian's postgresql is not installed (apt-get install postgresql; ./run.sh test installs it)")
+    assert "database postgresql+asyncpg://prefect:***@127.0.0.1" in secured.log()
+    with secured.client() as c:
+        r = c.post("/flows/", json=dict(name="ops-postgres-check"))
+        assert r.status_code in (200, 201), r.text
+    assert postgres.sql("SELECT count(*) FROM flow WHERE name = 'ops-postgres-check'") == "1"
+    assert not list(Path(secured.home).glob("*.db"))  # no SQLite file beside it

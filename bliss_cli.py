@@ -114,8 +114,14 @@ def cmd_scans(args) -> int:
 
 def _prefect_env() -> None:
     """Before Prefect is imported: no telemetry from the temporary local server (it logs a locked-database
-    traceback otherwise); the anny caches where the template build expects them."""
+    traceback otherwise); a start timeout that a busy machine can meet (the default 20 s is not always enough);
+    without PREFECT_API_URL, the temporary server's UI-only services off (flows._runtime.configure_embedded_server);
+    the anny caches where the template build expects them."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+    from flows._runtime import configure_embedded_server
+
+    configure_embedded_server()
     _setup_caches()
 
 
@@ -253,6 +259,131 @@ def cmd_status(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- operations: inbox ingest, serve, server
+
+
+def cmd_inbox(args) -> int:
+    """The ingest flow once on the workspace's inbox (a triggered round runs inline)."""
+    cfg = _load_config(args)
+    from bliss_core.workspace import Workspace
+
+    ws = Workspace.open(args.workspace)
+    _prefect_env()
+    from flows.ingest import ingest_inbox
+
+    r = ingest_inbox(str(ws.root), settle_seconds=args.settle, round_at=args.round_at, config=cfg.to_dict(),
+                     template=args.template)
+    print(f"{len(r['ingested'])} scan(s) ingested, {len(r['quarantined'])} quarantined, {len(r['waiting'])} still "
+          f"being written; {len(r['registered'])} registered with the latest round; {r['n_pending']} pending "
+          f"({r['n_new']} new)" + ("; a round was run" if r["round_started"] else ""))
+    for source, reason in r["quarantined"]:
+        print(f"quarantined: {source} ({reason})")
+    return 0
+
+
+def cmd_serve(args) -> int:
+    cfg = _load_config(args)
+    from bliss_core.workspace import Workspace
+
+    ws = Workspace.open(args.workspace)
+    _prefect_env()
+    from flows.serve import deployment_name, serve_workspace
+
+    name = args.name or deployment_name(ws.root)
+    cron = None if args.round_cron in ("", "none") else args.round_cron
+    print(f"serving ingest/{name} every {args.interval:g} s and next-round/{name} "
+          f"{'on cron ' + repr(cron) if cron else 'when the ingest triggers it'} for {ws.root}; "
+          f"drop scans into {ws.inbox_dir}. Ctrl-C or SIGTERM stops.", flush=True)
+    serve_workspace(str(ws.root), name=name, interval_s=args.interval, cron=cron, settle_seconds=args.settle,
+                    round_at=args.round_at, config=cfg.to_dict(), template=args.template)
+    print("stopped serving; schedules paused", flush=True)
+    return 0
+
+
+def server_env(host: str = "127.0.0.1", port: int = 4200, database_url: str | None = None,
+               auth: str | None = None, ui_api_url: str | None = None) -> dict[str, str]:
+    """The environment of `prefect server start` for `bliss server`: the API host and port, the URL the UI's
+    browser calls (`ui_api_url`, default http://<host>:<port>/api), the database (SQLite in PREFECT_HOME
+    unless `database_url`, e.g. postgresql+asyncpg://user:pass@db:5432/prefect) and basic auth ("user:pass",
+    required when `host` is not a loopback address). No telemetry, no promotional content in the UI."""
+    import ipaddress
+
+    from bliss_core.errors import ConfigError
+
+    if not 0 < int(port) < 65536:
+        raise ConfigError(f"port must be 1..65535, got {port}")
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = False  # a host name: reachable from elsewhere
+    if auth is not None and (":" not in auth or auth.startswith(":") or auth.endswith(":")):
+        raise ConfigError("the auth string must be USER:PASSWORD (e.g. --auth admin:a-long-secret)")
+    if not loopback and not auth:
+        raise ConfigError(f"the server would listen on {host}, beyond this machine, without authentication: "
+                          "pass --auth USER:PASSWORD (or set PREFECT_SERVER_API_AUTH_STRING); clients then set "
+                          "PREFECT_API_AUTH_STRING to the same string")
+    env = {"PREFECT_SERVER_API_HOST": host, "PREFECT_SERVER_API_PORT": str(int(port)),
+           "PREFECT_UI_API_URL": ui_api_url or f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{int(port)}/api",
+           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT": "false"}
+    if auth:
+        env["PREFECT_SERVER_API_AUTH_STRING"] = auth
+    if database_url:
+        if not database_url.startswith(("postgresql+asyncpg://", "sqlite+aiosqlite://")):
+            raise ConfigError(f"database URL {mask_password(database_url)!r} is not supported: use "
+                              "postgresql+asyncpg://USER:PASSWORD@HOST:5432/DB (PostgreSQL through asyncpg)")
+        env["PREFECT_API_DATABASE_CONNECTION_URL"] = database_url
+    return env
+
+
+def mask_password(url: str) -> str:
+    """The URL with its password replaced by ***, for printing."""
+    import re
+
+    return re.sub(r"(//[^:/@]+:)[^@]*@", r"\1***@", url)
+
+
+def cmd_server(args) -> int:
+    env = server_env(args.host, args.port, args.database_url or os.environ.get("PREFECT_API_DATABASE_CONNECTION_URL"),
+                     args.auth or os.environ.get("PREFECT_SERVER_API_AUTH_STRING"), args.ui_api_url)
+    db = mask_password(env.get("PREFECT_API_DATABASE_CONNECTION_URL", "")) or "SQLite in $PREFECT_HOME"
+    print(f"Prefect server on http://{args.host}:{args.port} (UI and API; the UI calls {env['PREFECT_UI_API_URL']}), "
+          f"database {db}, basic auth {'on' if 'PREFECT_SERVER_API_AUTH_STRING' in env else 'off (loopback only)'}. "
+          f"Clients: PREFECT_API_URL=http://{args.host}:{args.port}/api", flush=True)
+    prefect = Path(sys.executable).with_name("prefect")
+    argv = [str(prefect)] if prefect.is_file() else [sys.executable, "-m", "prefect"]
+    argv += ["server", "start", "--host", args.host, "--port", str(args.port)]
+    os.execve(argv[0], argv, {**os.environ, **env})  # the server replaces this process: signals reach it
+    return 0  # pragma: no cover
+
+
+def cmd_benchmark(args) -> int:
+    from bliss_core.errors import ConfigError
+
+    root = Path(args.workspace) if args.workspace else data_root() / f"benchmark-{args.scale}"
+    if args.scale == "paper" and not args.report_only and not args.yes_paper:
+        raise ConfigError("the paper scale runs for many hours (1,229 scans, 7 arms); pass --yes-paper to start it")
+    if not (root / "workspace.json").is_file():
+        from bliss_core.synth import synthesize_collection
+
+        template, _, _ = _template()
+        print(f"synthetic collection ({args.scale} preset, seed {args.seed}) in {root}")
+        synthesize_collection(root, template, args.scale, args.seed, progress=not args.quiet)
+    config = {}
+    if args.workers is not None:
+        config["max_workers"] = args.workers
+    if args.task_runner:
+        config["task_runner"] = args.task_runner
+    arms = [a for a in (args.arms or "").split(",") if a] or None
+    _prefect_env()
+    from flows.benchmark import benchmark
+
+    result = benchmark(str(root), scale=args.scale, arms=arms, report_only=args.report_only, config=config or None,
+                       template=args.template)
+    print(f"{len(result['arms_finished'])} arm(s) finished: {', '.join(result['arms_finished'])}; "
+          f"report: {result['report']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="bliss",
@@ -368,6 +499,75 @@ def build_parser() -> argparse.ArgumentParser:
     st = sub.add_parser("status", help="rounds, counts and the latest figures of a workspace")
     st.add_argument("workspace")
     st.set_defaults(func=cmd_status)
+
+    bm = sub.add_parser("benchmark", help="the paper's protocol on a synthetic collection: arms, figures, peer, "
+                                          "speed; report in WORKSPACE/reports/benchmark",
+                        description="Run the benchmark arms (BLiSS PCA + NJF, PCA only, FULL ANNOTATION, the two "
+                                    "non-rigid baselines, label efficiency), each in its own workspace under "
+                                    "WORKSPACE/reports/benchmark/arms (resumable; finished arms are skipped), then "
+                                    "write report.md with PNG figures and Parquet tables beside it. Without "
+                                    "--workspace, DATA_ROOT/benchmark-SCALE (synthesized with the scale's preset "
+                                    "when missing). See docs/BENCHMARKS.md.")
+    bm.add_argument("--scale", choices=["tiny", "small", "paper"], default="small",
+                    help="tiny: tests (minutes); small: the demo preset (about an hour on 2 cores); paper: the "
+                         "paper's protocol (hours)")
+    bm.add_argument("--workspace", help="a synthetic collection (with truth/); default DATA_ROOT/benchmark-SCALE")
+    bm.add_argument("--seed", type=int, default=0, help="seed when the collection is synthesized")
+    bm.add_argument("--arms", help="comma-separated subset of arms to run (default: all)")
+    bm.add_argument("--report-only", action="store_true", help="run no arm; report on the finished ones")
+    bm.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
+    bm.add_argument("--task-runner", choices=["threads", "processes"], help="per-scan task runner (default threads)")
+    bm.add_argument("--template", help="template .npz (default: anny-7k under the data root)")
+    bm.add_argument("--yes-paper", action="store_true", help="confirm a paper-scale run (hours)")
+    bm.add_argument("--quiet", action="store_true", help="no progress bar while synthesizing")
+    bm.set_defaults(func=cmd_benchmark)
+
+    def inbox_flags(q):
+        q.add_argument("--settle", type=float, default=10.0, metavar="SECONDS",
+                       help="a file counts as complete once unmodified this long (default 10); files named "
+                            "*.part, *.tmp, *.partial, *.crdownload or .* are always left alone")
+        q.add_argument("--round-at", type=int, default=10, metavar="N",
+                       help="start a round once N new scans are pending (default 10; 0: never)")
+
+    ib = sub.add_parser("inbox", help="run the ingest flow once: ingest the inbox, register new scans with the "
+                                      "latest round, run a round if enough are pending",
+                        description="The ingest flow once (what `bliss serve` runs on a schedule): every complete "
+                                    "inbox file is validated and moved into scans/ or quarantine/, recorded in the "
+                                    "scans table, registered with the latest round's model, and a round runs when "
+                                    "at least --round-at new scans are pending.")
+    ib.add_argument("workspace")
+    inbox_flags(ib)
+    config_flags(ib)
+    ib.set_defaults(func=cmd_inbox, rounds=None)
+
+    sv = sub.add_parser("serve", help="serve the workspace's deployments: the inbox ingest on an interval and "
+                                      "the next round on a cron (needs PREFECT_API_URL)",
+                        description="Serve two Prefect deployments until SIGTERM / Ctrl-C: ingest/NAME (the inbox "
+                                    "ingest every --interval seconds, one run at a time) and next-round/NAME (one more "
+                                    "round on --round-cron, or when the ingest triggers it). Needs a Prefect server: "
+                                    "`bliss server`, then PREFECT_API_URL=http://127.0.0.1:4200/api.")
+    sv.add_argument("workspace")
+    sv.add_argument("--name", help="deployment name (default: the workspace folder's name)")
+    sv.add_argument("--interval", type=float, default=60.0, metavar="SECONDS", help="ingest interval (default 60)")
+    sv.add_argument("--round-cron", default="0 2 * * *", metavar="CRON",
+                    help="cron of the round deployment (default '0 2 * * *'; 'none': no schedule)")
+    inbox_flags(sv)
+    config_flags(sv)
+    sv.set_defaults(func=cmd_serve, rounds=None)
+
+    se = sub.add_parser("server", help="start a local Prefect server with the UI (PostgreSQL with --database-url; "
+                                       "basic auth required beyond loopback)",
+                        description="Run `prefect server start` with the settings this pipeline needs: the UI on "
+                                    "http://HOST:PORT, SQLite in $PREFECT_HOME or PostgreSQL with --database-url, basic "
+                                    "auth with --auth (required when HOST is not a loopback address), no telemetry.")
+    se.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1; 0.0.0.0 needs --auth)")
+    se.add_argument("--port", type=int, default=4200)
+    se.add_argument("--database-url", help="postgresql+asyncpg://USER:PASSWORD@HOST:5432/DB (default: "
+                                           "$PREFECT_API_DATABASE_CONNECTION_URL, else SQLite)")
+    se.add_argument("--auth", metavar="USER:PASSWORD", help="basic auth string (default: "
+                                                            "$PREFECT_SERVER_API_AUTH_STRING)")
+    se.add_argument("--ui-api-url", help="API URL as the browser reaches it (default http://HOST:PORT/api)")
+    se.set_defaults(func=cmd_server)
     return p
 
 

@@ -7,19 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
+from bliss_core.report import cpu_model
+
 PROJECT = Path(__file__).resolve().parents[1]
 
 
 def machine(libraries: str = "") -> str:
     """The CPU, core count, python, commit and load average (plus `libraries`, a benchmark's own versions)."""
-    cpu = "unknown cpu"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=PROJECT, capture_output=True,
                             text=True).stdout.strip()
     load = os.getloadavg()[0]

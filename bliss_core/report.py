@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import io
 import math
+import platform
+from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -174,3 +176,14 @@ def markdown_table(rows: Sequence[Mapping], columns: Sequence[str] | None = None
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def cpu_model() -> str:
+    """The CPU's model name (from /proc/cpuinfo where there is one), for the machine line of every figure."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown cpu"

@@ -38,6 +38,7 @@ from prefect.logging import get_run_logger
 
 from bliss_core import tables
 from bliss_core.errors import ConfigError, WorkspaceError
+from bliss_core.report import cpu_model
 from bliss_core.registration import (EVALUATIONS, BlissConfig, RoundPaths, default_data_root, read_json,
                                      register_points, score_registration, worker_threads, write_json)
 from bliss_core.workspace import Workspace
@@ -405,14 +406,7 @@ def diversity_and_modes(bench_dir: str, source: str, arm_name: str, n_pool: int,
 
 def machine() -> dict:
     """What ran it: CPU model, cores, load average, Python / torch versions, commit."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     try:
         commit = subprocess.run(["git", "-C", str(PROJECT_ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                                 text=True, timeout=10).stdout.strip()

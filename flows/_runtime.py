@@ -85,6 +85,27 @@ def configure_embedded_server() -> bool:
     return True
 
 
+EMBEDDED_SERVER_NICENESS = 10
+"""Scheduling priority of the temporary server while rounds run: recording each task run costs it ~25 ms of CPU,
+which on a machine whose cores all register scans is taken from the scans; niced, it records them in the time
+the round leaves idle (its records lag a little behind)."""
+
+
+def yield_embedded_server_cpu() -> None:
+    """Lower the temporary local server's CPU priority (EMBEDDED_SERVER_NICENESS); a server of your own and a
+    server already niced are left alone."""
+    from prefect.server.api.server import SubprocessASGIServer
+
+    process = SubprocessASGIServer().server_process
+    if process is None or process.poll() is not None:
+        return
+    try:
+        if os.getpriority(os.PRIO_PROCESS, process.pid) < EMBEDDED_SERVER_NICENESS:
+            os.setpriority(os.PRIO_PROCESS, process.pid, EMBEDDED_SERVER_NICENESS)
+    except OSError:  # not ours to change (or gone): leave it
+        pass
+
+
 def current_api_url() -> str | None:
     """The Prefect API this process talks to: PREFECT_API_URL, or the temporary local server's URL."""
     from prefect.settings import PREFECT_API_URL

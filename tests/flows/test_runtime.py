@@ -4,7 +4,8 @@ import os
 
 import pytest
 
-from flows._runtime import EMBEDDED_SERVER_SETTINGS, Progress, configure_embedded_server
+from flows._runtime import (EMBEDDED_SERVER_NICENESS, EMBEDDED_SERVER_SETTINGS, Progress, configure_embedded_server,
+                            yield_embedded_server_cpu)
 
 
 @pytest.fixture
@@ -30,6 +31,16 @@ def test_embedded_default_switches_off_the_ui_only_services(clean_env):
 def test_a_server_of_ones_own_is_left_as_it_is(prefect_harness, clean_env):  # noqa: ARG001 - sets PREFECT_API_URL
     assert configure_embedded_server() is False
     assert not any(name in os.environ for name in EMBEDDED_SERVER_SETTINGS)
+
+
+def test_the_temporary_server_yields_the_cpu_to_the_round(prefect_harness):  # noqa: ARG001 - starts the server
+    from prefect.server.api.server import SubprocessASGIServer
+
+    pid = SubprocessASGIServer().server_process.pid  # the harness registers its server as the default one
+    yield_embedded_server_cpu()
+    assert os.getpriority(os.PRIO_PROCESS, pid) >= EMBEDDED_SERVER_NICENESS
+    yield_embedded_server_cpu()  # idempotent
+    assert os.getpriority(os.PRIO_PROCESS, pid) >= EMBEDDED_SERVER_NICENESS
 
 
 def test_progress_updates_every_five_percent_and_ends_at_100(prefect_harness, monkeypatch):  # noqa: ARG001

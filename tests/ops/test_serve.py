@@ -194,14 +194,17 @@ def test_ui_shows_the_round_with_its_artifacts(round_one, ops_server, tmp_path):
         b.goto(f"{ops_server.url}/runs/flow-run/{round_one}")
         b.wait_for("document.getElementById('artifacts') !== null")
         b.evaluate("document.getElementById('artifacts').click()")
-        text = b.wait_for(f"document.body.innerText.includes('{NAME}-round-1-summary') && document.body.innerText")
+        # the cards render one by one: wait until the last of them (the progress at 100 %) is on the page
+        done = f"scans registered: {ROUND_AT} of {ROUND_AT}"
+        text = b.wait_for(f"document.body.innerText.includes('{NAME}-round-1-summary') && "
+                          f"document.body.innerText.includes('{done}') && document.body.innerText")
         time.sleep(1.0)  # let the cards finish rendering
         shot = b.screenshot(tmp_path / "ui-round.png")
         for kind, key in (("TABLE", "round-1-figures"), ("MARKDOWN", "round-1-summary"),
                           ("PROGRESS", "round-1-progress")):
             assert f"{kind}\n{NAME}-{key}" in text, text[:3000]
         assert "round-1" in text and "Completed" in text
-        assert f"scans registered: {ROUND_AT} of {ROUND_AT}" in text  # the progress artifact at 100 %
+        assert done in text  # the progress artifact at 100 %
         # the summary artifact's own page: the markdown rendered, histograms included
         b.evaluate(f"[...document.querySelectorAll('a')].find(a => a.innerText.includes('{NAME}-round-1-summary'))"
                    ".click()")

@@ -65,11 +65,17 @@ EMBEDDED_SERVER_SETTINGS = {
     "PREFECT_SERVER_SERVICES_EVENT_PERSISTER_ENABLED": "false",  # the UI's event feed
     "PREFECT_API_EVENTS_STREAM_OUT_ENABLED": "false",  # live event stream to outside subscribers
     "PREFECT_SERVER_LOGS_STREAM_OUT_ENABLED": "false",  # live log stream to outside subscribers
+    # the task-run recorder writes task-run states in batches of up to 100 (at least every 5 s) instead of one
+    # database transaction per state event: a third of its CPU per task run (12 -> 4 ms here)
+    "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_BATCH_SIZE": "100",
+    "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_READ_BATCH_SIZE": "100",
 }
-"""Services of Prefect's temporary local server that serve only a UI, automations or outside subscribers, none
-of which the temporary server has. Flow and task runs, their states, logs and artifacts are still recorded (in
-$PREFECT_HOME/prefect.db, which a later `prefect server start` shows). They cost the server about a quarter of its
-CPU per task run (benchmarks/bm_round.py), on the cores the scans are registered on."""
+"""Settings of Prefect's temporary local server: its services that serve only a UI, automations or outside
+subscribers (none of which the temporary server has) off, and task-run states recorded in batches. Flow and task
+runs, their states, logs and artifacts are still recorded (in $PREFECT_HOME/prefect.db, which a later `prefect
+server start` shows), a few seconds later at most. On the cores the scans are registered on, the services cost the
+server about a quarter of its CPU per task run and the one-by-one writes two thirds of the rest
+(benchmarks/bm_round.py)."""
 
 
 def configure_embedded_server() -> bool:

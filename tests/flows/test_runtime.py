@@ -25,7 +25,14 @@ def test_embedded_default_switches_off_the_ui_only_services(clean_env):
     assert os.environ["PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED"] == "true"
     for name, value in EMBEDDED_SERVER_SETTINGS.items():
         if name != "PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED":
-            assert os.environ[name] == value == "false"
+            assert os.environ[name] == value
+    from prefect.settings import Settings
+
+    settings = Settings()  # what the temporary server, started after this, reads from the environment
+    assert not settings.server.services.event_persister.enabled
+    assert settings.server.services.triggers.enabled  # the user's choice
+    assert settings.server.services.task_run_recorder.batch_size == 100
+    assert settings.server.services.task_run_recorder.read_batch_size == 100
 
 
 def test_a_server_of_ones_own_is_left_as_it_is(prefect_harness, clean_env):  # noqa: ARG001 - sets PREFECT_API_URL

@@ -514,7 +514,8 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--workspace", help="a synthetic collection (with truth/); default DATA_ROOT/benchmark-SCALE")
     bm.add_argument("--seed", type=int, default=0, help="seed when the collection is synthesized")
     bm.add_argument("--arms", help="comma-separated subset of arms to run (default: all)")
-    bm.add_argument("--report-only", action="store_true", help="run no arm; report on the finished ones")
+    bm.add_argument("--report-only", action="store_true",
+                    help="run no arm and no peer scan; report on the finished arms and the peer scans so far")
     bm.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
     bm.add_argument("--task-runner", choices=["threads", "processes"], help="per-scan task runner (default threads)")
     bm.add_argument("--template", help="template .npz (default: anny-7k under the data root)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import logging
 import math
 import os
 import re
@@ -112,6 +113,23 @@ def yield_embedded_server_cpu() -> None:
         pass
 
 
+class _DropTaskCompletions(logging.Filter):
+    """Drops the "Finished in state Completed()" line Prefect logs for every completed task run (a task run
+    that fails logs it at ERROR, which passes)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.levelno == logging.INFO and str(record.msg).startswith("Finished in state"))
+
+
+def quiet_task_completions() -> None:
+    """Leave the completed task runs' lines out of the logs: a round has hundreds of them and formatting and
+    shipping each took a third of Prefect's time per task run, in the threads that register the scans. Their
+    states are still recorded (the UI shows every task run); the round logs its progress instead (Progress)."""
+    task_runs = logging.getLogger("prefect.task_runs")
+    if not any(isinstance(f, _DropTaskCompletions) for f in task_runs.filters):
+        task_runs.addFilter(_DropTaskCompletions())
+
+
 def current_api_url() -> str | None:
     """The Prefect API this process talks to: PREFECT_API_URL, or the temporary local server's URL."""
     from prefect.settings import PREFECT_API_URL
@@ -187,8 +205,8 @@ def png_data_url(png: bytes) -> str:
 
 
 class Progress:
-    """A Prefect progress artifact updated as work items finish: at every `percent` % of the total and at the
-    end (each update is a call to the API, so not one per item)."""
+    """A Prefect progress artifact updated, and a log line written, as work items finish: at every `percent` %
+    of the total and at the end (each update is a call to the API, so not one per item)."""
 
     def __init__(self, key: str, total: int, description: str, percent: float = 5.0):
         from prefect.artifacts import create_progress_artifact
@@ -206,8 +224,15 @@ class Progress:
             self.done += n
             if self.done >= self.total or self.done - self._shown >= self.every:
                 self._shown = self.done
-                update_progress_artifact(self.id, progress=100.0 * self.done / self.total,
-                                         description=f"{self.description}: {self.done} of {self.total}")
+                text = f"{self.description}: {self.done} of {self.total}"
+                update_progress_artifact(self.id, progress=100.0 * self.done / self.total, description=text)
+                _run_logger().info(text)
+
+
+def _run_logger():
+    from tasks._common import logger
+
+    return logger()
 
 
 def cpu_count() -> int:

@@ -630,7 +630,7 @@ def benchmark(workspace: str, scale: str = "small", arms: list[str] | None = Non
               config: dict | None = None, template: str | None = None) -> dict:
     """Run the benchmark arms on the synthetic collection in `workspace` (finished arms are skipped) and write
     WORKSPACE/reports/benchmark/report.md with its figures and tables. arms: a subset of the arm names;
-    report_only: no arm is run, the report covers the finished ones; config: BlissConfig settings over the
+    report_only: no arm and no peer scan is run, the report covers the finished arms and the peer's scans so far; config: BlissConfig settings over the
     scale's (e.g. max_workers, task_runner)."""
     if scale not in SCALES:
         raise ConfigError(f"unknown benchmark scale {scale!r}; choose one of {', '.join(SCALES)}")
@@ -662,7 +662,8 @@ def benchmark(workspace: str, scale: str = "small", arms: list[str] | None = Non
     heat = div = None
     if main:
         heat = heat_maps(str(bench), main)
-        peer_and_speed(str(bench), main, sc.peer_scans, sc.peer_points, sc.peer_steps)
+        if not report_only:  # the peer takes seconds to a minute per scan: a report-only run uses the rows so far
+            peer_and_speed(str(bench), main, sc.peer_scans, sc.peer_points, sc.peer_steps)
         div = diversity_and_modes(str(bench), str(ws.root), main, sc.diversity_pool, sc.diversity_samples)
     report = write_report(bench, scale, sc, all_arms, str(ws.root), heat, div)
     create_markdown_artifact(markdown=report.read_text()[:60000], key=artifact_key(ws, "benchmark"),

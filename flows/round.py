@@ -26,8 +26,8 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from bliss_core import tables
 from bliss_core.errors import BlissError
 from bliss_core.registration import EVALUATIONS, BlissConfig, render_histogram_png
-from flows._runtime import (Progress, artifact_key, cpu_count, plain, png_data_url, resolve_template,
-                            yield_embedded_server_cpu)
+from flows._runtime import (Progress, artifact_key, cpu_count, plain, png_data_url, quiet_task_completions,
+                            resolve_template, yield_embedded_server_cpu)
 from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
                    register_scan, retrain_njf, score_scan, start_round)
 from tasks._common import open_workspace
@@ -47,6 +47,7 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     t_start = time.perf_counter()
     cfg = BlissConfig.coerce(config)  # bad settings fail here, before any work
     yield_embedded_server_cpu()
+    quiet_task_completions()
     log = get_run_logger()
     ws = open_workspace(workspace)
     workspace = str(ws.root)

@@ -1,10 +1,12 @@
 """What the flows share (flows/_runtime.py): the embedded server's settings and the progress artifact."""
 
+import logging
 import os
 
 import pytest
 
 from flows._runtime import (EMBEDDED_SERVER_NICENESS, EMBEDDED_SERVER_SETTINGS, Progress, configure_embedded_server,
+                            quiet_task_completions,
                             yield_embedded_server_cpu)
 
 
@@ -50,7 +52,7 @@ def test_the_temporary_server_yields_the_cpu_to_the_round(prefect_harness):  # n
     assert os.getpriority(os.PRIO_PROCESS, pid) >= EMBEDDED_SERVER_NICENESS
 
 
-def test_progress_updates_every_five_percent_and_ends_at_100(prefect_harness, monkeypatch):  # noqa: ARG001
+def test_progress_updates_every_five_percent_and_ends_at_100(prefect_harness, monkeypatch, caplog):  # noqa: ARG001
     import prefect.artifacts
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactCollectionFilter, ArtifactCollectionFilterKey
@@ -64,11 +66,45 @@ def test_progress_updates_every_five_percent_and_ends_at_100(prefect_harness, mo
 
     monkeypatch.setattr(prefect.artifacts, "update_progress_artifact", recorded)
     progress = Progress("runtime-test-progress", 130, "scans registered")
-    for _ in range(130):
-        progress.step()
+    with caplog.at_level(logging.INFO, logger="bliss"):
+        for _ in range(130):
+            progress.step()
     assert progress.every == 7 and len(calls) == 19  # at 7, 14, ..., 126, then the end
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("scans registered")]
+    assert len(lines) == 19 and lines[0] == "scans registered: 7 of 130" and lines[-1] == "scans registered: 130 of 130"
     assert calls[-1] == 100.0 and calls == sorted(calls)
     with get_client(sync_client=True) as client:
         found = client.read_latest_artifacts(artifact_filter=ArtifactCollectionFilter(
             key=ArtifactCollectionFilterKey(any_=["runtime-test-progress"])))
     assert len(found) == 1 and float(found[0].data) == 100.0
+
+
+def test_completed_task_runs_log_no_line_but_failures_and_task_messages_do(prefect_harness, caplog):  # noqa: ARG001
+    from prefect import flow, task
+
+    @task(task_run_name="ok-{i}")
+    def ok(i):
+        from prefect.logging import get_run_logger
+
+        get_run_logger().info(f"task message {i}")
+        return i
+
+    @task(task_run_name="boom")
+    def boom():
+        raise ValueError("boom")
+
+    @flow
+    def both():
+        quiet_task_completions()
+        quiet_task_completions()  # once is enough: a second call adds nothing
+        ok(1)
+        boom(return_state=True)
+
+    with caplog.at_level(logging.INFO):
+        both()
+    messages = [(r.name, r.levelno, r.getMessage()) for r in caplog.records]
+    task_lines = [m for m in messages if m[0] == "prefect.task_runs"]
+    assert ("prefect.task_runs", logging.INFO, "task message 1") in task_lines
+    assert not [m for m in task_lines if m[2].startswith("Finished in state Completed")]
+    assert [m for m in task_lines if m[1] == logging.ERROR and m[2].startswith("Finished in state Failed")]
+    assert sum(type(f).__name__ == "_DropTaskCompletions" for f in logging.getLogger("prefect.task_runs").filters) == 1

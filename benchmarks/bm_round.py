@@ -6,7 +6,8 @@ Run:  .venv/bin/python -m benchmarks.bm_round [--preset tiny|small] [--repeats 2
 (a) "plain": every task's `.fn`, in the flow's order, on a thread pool of the flow's worker count (the same
     per-scan and per-round work, the same report files, no Prefect);
 (b) "flow": the Prefect round flow (flows.round.round_flow, with the task runner the bootstrap gives it).
-Round 1 runs on a fresh copy of the workspace each time, interleaved a, b, a, b ... in one process, after a
+Round 1 runs on a fresh copy of the workspace each time, interleaved a, b, b, a, a, b ... in one process (neither
+way always goes first; the CPU of the process's background threads, Prefect's own, is printed per run), after a
 warm-up that imports everything and starts Prefect's temporary server the way `bliss` does (its start is printed
 on its own: a process pays it once, not once per round). Printed: wall-time medians per stage and the share
 (flow - plain) / flow.
@@ -34,9 +35,11 @@ os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import re  # noqa: E402
 import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
+import threading  # noqa: E402
 import time  # noqa: E402
 from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 from datetime import datetime, timezone  # noqa: E402
@@ -117,18 +120,45 @@ def settle(idle_rate: float, limit_s: float = 90.0) -> None:
             return
 
 
+def thread_cpu() -> dict[int, tuple[str, float]]:
+    """{native thread id: (Python thread name, CPU seconds)} of this process's live Python threads (Linux)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for t in threading.enumerate():
+        try:
+            fields = Path(f"/proc/self/task/{t.native_id}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, TypeError):
+            continue
+        out[t.native_id] = (t.name, (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def background_cpu(before: dict, after: dict) -> dict[str, float]:
+    """CPU seconds spent during a run by the threads alive before and after it, but the main thread (the task
+    runners' pools come and go with the run; what stays is Prefect's own event loops and workers), by name."""
+    used: dict[str, float] = {}
+    for tid, (name, cpu) in after.items():
+        if tid in before and name != "MainThread":
+            key = re.sub(r"[-_ ]?\d+$", "", name)  # worker-1, worker-2 -> worker
+            used[key] = used.get(key, 0.0) + cpu - before[tid][1]
+    return {k: v for k, v in sorted(used.items(), key=lambda kv: -kv[1]) if v > 0.005}
+
+
 def measured(run, idle_rate: float = 0.0) -> dict:
     """Wall and CPU seconds of run(); the server's CPU is counted until it has caught up (settle), less its
-    idle rate over that wait."""
+    idle rate over that wait; and the CPU of this process's background threads (background_cpu)."""
     c0, s0 = cpu_seconds()
+    threads0 = thread_cpu()
     t0 = time.perf_counter()
     value = run()
     wall = time.perf_counter() - t0
     c1 = cpu_seconds()[0]
+    threads1 = thread_cpu()
     settle(idle_rate)
     waited = time.perf_counter() - t0 - wall
     s1 = cpu_seconds()[1]
-    return dict(wall_s=wall, cpu_s=c1 - c0, server_cpu_s=max(0.0, s1 - s0 - idle_rate * waited), value=value)
+    return dict(wall_s=wall, cpu_s=c1 - c0, server_cpu_s=max(0.0, s1 - s0 - idle_rate * waited),
+                background_cpu=background_cpu(threads0, threads1), value=value)
 
 
 def idle_server_rate(seconds: float = 10.0) -> float:
@@ -281,7 +311,7 @@ def main(argv=None) -> int:
     runs = {"plain": [], "flow": []}
     ways = {"plain": plain_round, "flow": flow_round}
     for i in range(0 if args.task_runs_only else args.repeats):
-        for way in ("plain", "flow"):
+        for way in ("plain", "flow") if i % 2 == 0 else ("flow", "plain"):  # ABBA: neither way always goes first
             ws = home / f"{way}-{i}"
             fresh_copy(src, ws)
             clear_model_cache()  # each run loads its models like a fresh round
@@ -294,6 +324,9 @@ def main(argv=None) -> int:
             print(f"  {way:5s} #{i + 1}: wall {m['wall_s']:7.1f} s, CPU {m['cpu_s']:7.1f} s + server "
                   f"{m['server_cpu_s']:5.1f} s above idle; " + ", ".join(f"{k[8:]} {m[k]:.1f}" for k in PHASES)
                   + f" s; accepted {m['n_accepted']}, load {load:.2f}", flush=True)
+            if m["background_cpu"]:
+                print("          CPU of background threads: " + ", ".join(
+                    f"{name} {cpu:.2f} s" for name, cpu in m["background_cpu"].items()), flush=True)
             shutil.rmtree(ws, ignore_errors=True)
 
     cost = per_task_run_cost(cfg.workers, idle)

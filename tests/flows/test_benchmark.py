@@ -99,6 +99,23 @@ def test_a_rerun_skips_the_finished_arms(benchmarked):
     assert all(r["skipped"] for r in again["ran"])
 
 
+def test_report_only_runs_no_arm_and_no_peer_scan(benchmarked):
+    from flows.benchmark import benchmark
+
+    ws, _ = benchmarked
+    bench = ws / "reports" / "benchmark"
+    peer, kept = bench / "peer.parquet", bench / "peer.kept"
+    peer.rename(kept)  # as if the peer had not reached any scan yet
+    try:
+        (bench / "report.md").unlink()
+        again = benchmark(str(ws), scale="tiny", report_only=True)
+        assert again["ran"] == [] and sorted(again["arms_finished"]) == sorted(ARMS)
+        assert not peer.exists()  # the peer is left to a run with arms
+        assert "## Table 2 analogue" in (bench / "report.md").read_text()
+    finally:
+        kept.replace(peer)
+
+
 def test_bad_requests_are_refused(benchmarked):
     from flows.benchmark import benchmark
 

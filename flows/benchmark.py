@@ -630,8 +630,8 @@ def benchmark(workspace: str, scale: str = "small", arms: list[str] | None = Non
               config: dict | None = None, template: str | None = None) -> dict:
     """Run the benchmark arms on the synthetic collection in `workspace` (finished arms are skipped) and write
     WORKSPACE/reports/benchmark/report.md with its figures and tables. arms: a subset of the arm names;
-    report_only: no arm and no peer scan is run, the report covers the finished arms and the peer's scans so far; config: BlissConfig settings over the
-    scale's (e.g. max_workers, task_runner)."""
+    report_only: no arm and no peer scan is run, the report covers the finished arms and the peer's scans so far;
+    config: BlissConfig settings over the scale's (e.g. max_workers, task_runner)."""
     if scale not in SCALES:
         raise ConfigError(f"unknown benchmark scale {scale!r}; choose one of {', '.join(SCALES)}")
     sc = SCALES[scale]

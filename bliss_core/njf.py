@@ -39,7 +39,8 @@ seeded validation_fraction of the pairs is held out and the weights of the epoch
 loss are returned (the starting weights when no epoch beats them). Measured on the stand-in pairs of data/demo
 (benchmarks/bm_njf.py, validation_fraction 0.1), without it a 3x
 longer training over-fits (100 pairs: eval v2v 1.113 cm at 40 epochs, 1.219 cm at 120); with it the 3x
-training is within 0.2 % of the default (1.121 vs 1.122 cm).
+training is within 0.2 % of the default (1.121 vs 1.122 cm); with validation_fraction 0.3 (--paper-scale
+--long 3) both reach 1.156 cm, the default in 203 s.
 
 Checkpoints are safetensors files (tensors only) whose metadata holds the format, the config, the topology
 of the template (vertex/face counts and a digest of the faces) and a sha256 over tensors and metadata, so a

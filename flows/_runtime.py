@@ -220,19 +220,15 @@ class Progress:
     def step(self, n: int = 1) -> None:
         from prefect.artifacts import update_progress_artifact
 
+        from tasks._common import logger
+
         with self._lock:
             self.done += n
             if self.done >= self.total or self.done - self._shown >= self.every:
                 self._shown = self.done
                 text = f"{self.description}: {self.done} of {self.total}"
                 update_progress_artifact(self.id, progress=100.0 * self.done / self.total, description=text)
-                _run_logger().info(text)
-
-
-def _run_logger():
-    from tasks._common import logger
-
-    return logger()
+                logger().info(text)
 
 
 def cpu_count() -> int:

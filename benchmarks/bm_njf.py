@@ -16,7 +16,8 @@ Prints the machine, then
    10-minute budget. --long F also trains F x epochs and compares.
 3. --real: the round's own path instead of stand-ins. A PCA (k = 11) of the registered_pca manual
    registrations (as tasks/rounds.py rebuild_pca); pairs from g(S) exactly as tasks/scans.py prepare_pair
-   (`registration.deform_pair`), the pairs whose fit failed left out as retrain_njf does; the eval scans
+   (`registration.deform_pair`, with the fitted pose for the centroid offset), the pairs whose fit failed
+   left out as retrain_njf does; the eval scans
    registered and scored exactly as evaluate_scan (`register_points`, `evaluate_registration`). Prints eval
    v2v (cm) PCA only vs PCA + NJF, median and mean, and the training time.
 OMP/OpenBLAS threads are set to 1 before any import and torch.set_num_threads(1).
@@ -153,7 +154,7 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
             skipped.append(f"{scan_id} ({fit.fit_chamfer_mm:.0f} mm)")
             continue
         target = tables.list_to_verts(manual.loc[scan_id, "verts"])
-        samples.append(njf.prepare_sample(system, x0, canonical, target, config=config))
+        samples.append(njf.prepare_sample(system, x0, canonical, target, pose=fit.pose, config=config))
     prep_s = time.perf_counter() - t0
     model, history = njf.train_njf(system, samples, config, progress=sys.stderr.isatty())
     print(f"real loop: {len(samples)} pairs from g(S) in {prep_s:.0f} s (left out, fit failed: {skipped or 'none'}); "
@@ -162,6 +163,9 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
     if history["validation_loss"]:
         print(f"  validation loss: before {history['initial_validation_loss']:.2f}, best "
               f"{min(history['validation_loss']):.2f}")
+    if history.get("offset_ridge_weight") is not None:
+        print(f"  centroid offset: ridge weight {history['offset_ridge_weight']:g}, leave-one-out RMS "
+              f"{history['offset_loo_rmse_cm']:.2f} cm vs {history['offset_zero_rmse_cm']:.2f} cm for no offset")
     round_model = registration.RoundModel(template, fit_model, system, model, cfg, "bm_njf-real")
     rows, njf_s = [], []
     for scan_id in ids("eval")[:eval_limit]:

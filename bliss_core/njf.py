@@ -7,7 +7,18 @@ f maps the PCA fit X0 (V, 3, canonical pose) and the scan S to a registration X'
 with J_t(X0) the Jacobian of X0 on face t of the source mesh of a `PoissonSystem` (the template), B_t that
 face's tangent frame (3, 2) and A_t (3, 2) the predicted change of the Jacobian's in-plane part (its normal
 part would drop out of the solve anyway). The MLP's last layer starts at zero, so an untrained model returns
-X0 exactly (to float64 rounding of the solve). Translation is not learned: X' gets the centroid of X0.
+X0 exactly (to float64 rounding of the solve). The solve fixes X' up to a translation, and the losses are centred,
+so the network never sees where the body sits; X' gets the centroid of X0 plus an offset predicted from the fitted
+pose (below).
+
+Centroid offset (`fit_centroid_offset`): the projection g trades shape for pose (a bent knee for a shorter
+shin), so the centroid of X0 relative to the root joint is off by about 1 cm per axis, and that offset follows
+the fitted pose. A ridge regression from the pose's joint rotations (root excluded: it only places the scan)
+to centroid(X) - centroid(X0) is fitted in closed form on the training pairs, its ridge weight picked by exact
+leave-one-out error; when no weight beats a zero offset, the offset is zero (X0's centroid). Measured on
+data/demo (benchmarks/bm_njf.py --real: 19 pairs with X0 = g(S), 30 eval scans): eval v2v mean 2.941 cm with PCA
+only, 2.842 with f; without the offset f tied PCA only (2.943). A posed registration is unchanged by the offset:
+register_points moves the root translation of the pose back by it.
 
 Inputs are plain arrays (no dependency on the projection fit g):
 - x0 (V, 3): the canonical PCA fit, metres.
@@ -55,6 +66,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import math
 import statistics
 import time
 import weakref
@@ -71,12 +83,15 @@ from bliss_core.errors import BlissError, ConfigError
 
 __all__ = [
     "FACE_FEATURES",
+    "CentroidOffset",
     "NJFCheckpointError",
     "NJFConfig",
     "NJFModel",
     "Sample",
     "face_features",
+    "fit_centroid_offset",
     "load_checkpoint",
+    "pose_features",
     "predict",
     "prepare_sample",
     "save_checkpoint",
@@ -84,7 +99,9 @@ __all__ = [
 ]
 
 FORMAT_NAME = "bliss-njf"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the centroid-offset regression (pose_* / offset_* buffers)
+_READABLE_VERSIONS = ("1", "2")  # a version-1 checkpoint loads as a model without a centroid offset
+_OFFSET_BUFFERS = ("pose_mean", "pose_scale", "offset_weights", "offset_bias")
 FACE_FEATURES = 34
 """C: per-face features written by `face_features` (12 of X0's geometry + 22 of scan evidence)."""
 _DEVICES = ("auto", "cpu", "cuda")
@@ -241,8 +258,9 @@ class Sample:
 
     face_features (F, C) float32; shape_points (n_shape_points, 3), scan_points (n_scan_points, 3) float32,
     relative to `centroid`; base_jacobians (F, 3, 3) float64: J(X0); base_tangent (F, 3, 2): J(X0) B;
-    centroid (3,) float64: mean of X0. With a target X: target (V, 3) float64 centred, target_tangent
-    (F, 3, 2): J(X) B; else None. n_neighbours, n_scan_points, n_shape_points, smoothing_steps,
+    centroid (3,) float64: mean of X0; pose_features (D,) float64: the fitted pose's joint rotations without
+    the root's (D = 0 without a pose). With a target X: target (V, 3) float64 centred, target_tangent
+    (F, 3, 2): J(X) B, target_offset (3,): centroid(X) - centroid(X0); else None. n_neighbours, n_scan_points, n_shape_points, smoothing_steps,
     max_offset_m: the settings the sample was prepared with; topology: digest of the template's faces.
     """
 
@@ -252,8 +270,10 @@ class Sample:
     base_jacobians: torch.Tensor
     base_tangent: torch.Tensor
     centroid: torch.Tensor
+    pose_features: torch.Tensor
     target: torch.Tensor | None
     target_tangent: torch.Tensor | None
+    target_offset: torch.Tensor | None
     n_neighbours: int
     n_scan_points: int
     n_shape_points: int
@@ -338,14 +358,24 @@ def _as_verts(name: str, a, n_verts: int) -> np.ndarray:
     return arr
 
 
-def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=None, *,
+def pose_features(pose) -> np.ndarray:
+    """(D,) the joint rotations of a pose vector (J*3 + 3: axis-angles, then the root translation) without the
+    root joint's rotation and the translation, which only place the body in the scanner."""
+    pose = np.asarray(pose, dtype=np.float64).ravel()
+    if pose.size < 9 or pose.size % 3:
+        raise ValueError(f"pose must be a pose vector of J*3 + 3 numbers with J >= 2, got {pose.size} numbers.")
+    return pose[3:-3].copy()
+
+
+def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=None, *, pose=None,
                    config: NJFConfig | None = None) -> Sample:
     """Precompute one (X0, scan) pair for `train_njf` / `predict`.
 
     system: the Poisson system of the template (source mesh of every sample). x0 (V, 3): the canonical PCA
     fit. scan_canonical (P, 3): the scan's points un-posed into the canonical frame by the caller
     (`skinning.unpose_points`). target (V, 3) or None: the ground-truth canonical registration X, for
-    training. config: the settings of the inputs (n_neighbours, n_scan_points, n_shape_points,
+    training. pose (J*3 + 3,) or None: the fitted pose of g(S), input of the centroid offset (a model that
+    predicts an offset needs it). config: the settings of the inputs (n_neighbours, n_scan_points, n_shape_points,
     smoothing_steps, max_offset_m, seed); use the model's config. Raises ValueError on malformed input.
     """
     config = NJFConfig() if config is None else config
@@ -364,16 +394,18 @@ def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=Non
     base = poisson.jacobians(system, x0)
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
     f64 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
-    tgt = tgt_tangent = None
+    tgt = tgt_tangent = tgt_offset = None
     if target is not None:
         tgt = _as_verts("target", target, system.n_verts)
         tgt_tangent = f64(poisson.jacobians(system, tgt) @ system.frames)
+        tgt_offset = f64(tgt.mean(axis=0) - centroid)
         tgt = f64(tgt - tgt.mean(axis=0))
     settings = _sample_settings(config)
     return Sample(face_features=f32(feats), shape_points=f32(x0[shape_idx] - centroid),
                   scan_points=f32(scan[scan_idx] - centroid), base_jacobians=f64(base),
-                  base_tangent=f64(base @ system.frames), centroid=f64(centroid), target=tgt,
-                  target_tangent=tgt_tangent, n_neighbours=settings[0], n_scan_points=settings[1],
+                  base_tangent=f64(base @ system.frames), centroid=f64(centroid),
+                  pose_features=f64(np.zeros(0) if pose is None else pose_features(pose)), target=tgt,
+                  target_tangent=tgt_tangent, target_offset=tgt_offset, n_neighbours=settings[0], n_scan_points=settings[1],
                   n_shape_points=settings[2], smoothing_steps=settings[3], max_offset_m=settings[4],
                   topology=topology_digest(system))
 
@@ -398,10 +430,12 @@ class NJFModel(nn.Module):
     """f(X0, S): per-face changes A (B, F, 3, 2) of the in-plane Jacobians from precomputed inputs.
 
     Buffers feature_mean / feature_std (C,) standardize the face features (set from the training pairs by
-    `train_njf`). The last layer is zero at construction: A = 0, so the solve returns X0.
+    `train_njf`). The last layer is zero at construction: A = 0, so the solve returns X0. Buffers pose_mean,
+    pose_scale (D,), offset_weights (D, 3), offset_bias (3,) (float64) hold the centroid offset
+    (`fit_centroid_offset`); zero at construction, and D = 0 for a model without one.
     """
 
-    def __init__(self, config: NJFConfig, topology: str = ""):
+    def __init__(self, config: NJFConfig, topology: str = "", n_pose_features: int = 0):
         super().__init__()
         self.config = config
         self.topology = topology  # digest of the template the model was trained for ("" = not yet trained)
@@ -416,6 +450,20 @@ class NJFModel(nn.Module):
         nn.init.zeros_(self.head.bias)
         self.register_buffer("feature_mean", torch.zeros(FACE_FEATURES))
         self.register_buffer("feature_std", torch.ones(FACE_FEATURES))
+        d = int(n_pose_features)
+        self.register_buffer("pose_mean", torch.zeros(d, dtype=torch.float64))
+        self.register_buffer("pose_scale", torch.ones(d, dtype=torch.float64))
+        self.register_buffer("offset_weights", torch.zeros(d, 3, dtype=torch.float64))
+        self.register_buffer("offset_bias", torch.zeros(3, dtype=torch.float64))
+
+    @property
+    def n_pose_features(self) -> int:
+        return int(self.pose_mean.shape[0])
+
+    def centroid_offset(self, pose_features: torch.Tensor) -> torch.Tensor:
+        """(B, D) pose features -> (B, 3) offset of X' from the centroid of X0, metres."""
+        z = (pose_features.to(self.pose_mean) - self.pose_mean) / self.pose_scale
+        return z @ self.offset_weights + self.offset_bias
 
     def forward(self, face_features: torch.Tensor, shape_points: torch.Tensor,
                 scan_points: torch.Tensor, feature_noise: torch.Tensor | None = None) -> torch.Tensor:
@@ -468,6 +516,81 @@ def losses(config: NJFConfig, samples, deltas: torch.Tensor, verts: torch.Tensor
 
 
 # --------------------------------------------------------------------------------------------------------
+# The centroid offset: ridge regression from the fitted pose, in closed form
+
+RIDGE_WEIGHTS = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1e3, 1e4, 1e5)
+"""Candidate ridge weights (on standardized pose features) for `fit_centroid_offset`."""
+
+
+@dataclass(frozen=True)
+class CentroidOffset:
+    """offset = ((features - mean) / scale) @ weights + bias (metres); weights and bias zero when no ridge
+    weight beats a zero offset in leave-one-out error. loo_rmse_m / zero_rmse_m: root mean square of the
+    leave-one-out residual of the chosen fit / of a zero offset over the pairs; ridge_weight: the chosen one
+    (None: zero offset)."""
+
+    mean: np.ndarray
+    scale: np.ndarray
+    weights: np.ndarray
+    bias: np.ndarray
+    ridge_weight: float | None
+    loo_rmse_m: float
+    zero_rmse_m: float
+
+
+def fit_centroid_offset(features, offsets, ridge_weights=RIDGE_WEIGHTS) -> CentroidOffset:
+    """Ridge regression of offsets (N, 3) on features (N, D), with an unpenalized intercept; the ridge weight
+    of `ridge_weights` with the lowest exact leave-one-out error (hat-matrix shortcut) is kept if it beats a
+    zero offset, else the offset is zero. Constant features get zero weight. Fewer than 3 pairs: zero."""
+    F = np.asarray(features, dtype=np.float64)
+    Y = np.asarray(offsets, dtype=np.float64)
+    n, d = F.shape
+    zero_mse = float((Y ** 2).sum(1).mean()) if n else 0.0
+    none = CentroidOffset(np.zeros(d), np.ones(d), np.zeros((d, 3)), np.zeros(3), None, math.sqrt(zero_mse),
+                          math.sqrt(zero_mse))
+    if n < 3:
+        return none
+    mean, std = F.mean(0), F.std(0)
+    scale = np.where(std > 1e-9, std, 1.0)
+    A = np.where(std > 1e-9, (F - mean) / scale, 0.0)  # (N, D), centred
+    y_mean = Y.mean(0)
+    U, sv, Vt = np.linalg.svd(A, full_matrices=False)
+    best = (zero_mse, None)
+    for lam in ridge_weights:
+        shrink = sv ** 2 / (sv ** 2 + lam)
+        hat_diag = (U ** 2) @ shrink + 1.0 / n  # diagonal of the hat matrix, intercept included
+        fitted = U @ (shrink[:, None] * (U.T @ (Y - y_mean))) + y_mean
+        loo = (Y - fitted) / (1.0 - hat_diag)[:, None]
+        mse = float((loo ** 2).sum(1).mean())
+        if mse < best[0]:
+            best = (mse, lam)
+    if best[1] is None:
+        return none
+    lam = best[1]
+    weights = Vt.T @ ((sv / (sv ** 2 + lam))[:, None] * (U.T @ (Y - y_mean)))  # (D, 3)
+    return CentroidOffset(mean, scale, weights, y_mean, float(lam), math.sqrt(best[0]), math.sqrt(zero_mse))
+
+
+def _fit_offset_into(model: NJFModel, samples: list) -> dict:
+    """Fit the centroid offset on all pairs (when each has pose features) into the model's buffers."""
+    dims = {int(s.pose_features.shape[0]) for s in samples}
+    if dims == {0}:
+        return {}
+    if len(dims) != 1:
+        raise ValueError(f"the samples' poses differ in length ({sorted(dims)} features): some were prepared "
+                         "without pose= or for another skeleton; prepare them all alike.")
+    fit = fit_centroid_offset(torch.stack([s.pose_features for s in samples]).numpy(),
+                              torch.stack([s.target_offset for s in samples]).numpy())
+    d = dims.pop()
+    for name, value in (("pose_mean", fit.mean), ("pose_scale", fit.scale), ("offset_weights", fit.weights),
+                        ("offset_bias", fit.bias)):
+        setattr(model, name, torch.from_numpy(np.ascontiguousarray(value, dtype=np.float64)))
+    assert model.n_pose_features == d
+    return dict(offset_ridge_weight=fit.ridge_weight, offset_loo_rmse_cm=100 * fit.loo_rmse_m,
+                offset_zero_rmse_cm=100 * fit.zero_rmse_m)
+
+
+# --------------------------------------------------------------------------------------------------------
 # Training and inference
 
 
@@ -511,10 +634,10 @@ def _check_samples(system, samples, config: NJFConfig, need_target: bool) -> lis
     return samples
 
 
-def _seeded_model(config: NJFConfig, topology: str) -> NJFModel:
+def _seeded_model(config: NJFConfig, topology: str, n_pose_features: int = 0) -> NJFModel:
     with torch.random.fork_rng(devices=[]):  # the caller's global RNG is left as it was
         torch.manual_seed(config.seed)
-        return NJFModel(config, topology)
+        return NJFModel(config, topology, n_pose_features)
 
 
 def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None = None, init_state=None,
@@ -539,9 +662,12 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     device = _device(config)
     t_start = time.perf_counter()
     with _threads(config.threads):
-        model = _seeded_model(config, topology_digest(system))
+        state = None
         if init_state is not None:
             state = init_state.state_dict() if isinstance(init_state, nn.Module) else init_state
+        n_pose = int(state["pose_mean"].shape[0]) if state is not None and "pose_mean" in state else 0
+        model = _seeded_model(config, topology_digest(system), n_pose)
+        if state is not None:
             try:
                 model.load_state_dict(state, strict=True)
             except RuntimeError as exc:
@@ -550,6 +676,7 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
             feats = torch.cat([s.face_features for s in samples]).double()
             model.feature_mean.copy_(feats.mean(0).float())
             model.feature_std.copy_(feats.std(0).clamp_min(1e-8).float())
+        offset_info = _fit_offset_into(model, samples)  # closed form, refitted on every training
         model.to(device)
         rng = np.random.default_rng(config.seed)
         train, held_out = _split_validation(samples, config.validation_fraction, rng)
@@ -599,7 +726,8 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     model.to("cpu").eval()
     history.update(seconds=time.perf_counter() - t_start, seconds_per_step=float(statistics.median(step_times)),
                    steps=len(step_times), best_epoch=best[1] if held_out else config.epochs,
-                   n_train=len(train), n_validation=len(held_out), device=str(device), threads=config.threads)
+                   n_train=len(train), n_validation=len(held_out), device=str(device), threads=config.threads,
+                   **offset_info)
     return model, history
 
 
@@ -625,7 +753,8 @@ def _validation_loss(model: NJFModel, system, samples: list, config: NJFConfig, 
 
 
 def predict(model: NJFModel, system: poisson.PoissonSystem, samples, batch_size: int = 8) -> list[np.ndarray]:
-    """X' = f(X0, S) for each sample: a list of (V, 3) float64 arrays, canonical, with X0's centroid.
+    """X' = f(X0, S) for each sample: a list of (V, 3) float64 arrays, canonical, with X0's centroid plus the
+    model's centroid offset (zero for a model without one; a model with one needs samples prepared with pose=).
 
     No gradient tracking; samples are processed `batch_size` at a time (same results as one by one, to
     float32 rounding).
@@ -638,6 +767,12 @@ def predict(model: NJFModel, system: poisson.PoissonSystem, samples, batch_size:
     if batch_size < 1:
         raise ValueError(f"batch_size must be positive, got {batch_size}.")
     samples = _check_samples(system, samples, model.config, need_target=False)
+    if model.n_pose_features:
+        bad = [i for i, s in enumerate(samples) if s.pose_features.shape[0] != model.n_pose_features]
+        if bad:
+            raise ValueError(f"samples {bad[:5]} have {samples[bad[0]].pose_features.shape[0]} pose features, the "
+                             f"model's centroid offset takes {model.n_pose_features}; prepare them with "
+                             "pose=<the fitted pose>.")
     device = next(model.parameters()).device
     out = []
     with _threads(model.config.threads), torch.inference_mode():
@@ -647,6 +782,8 @@ def predict(model: NJFModel, system: poisson.PoissonSystem, samples, batch_size:
             batch = samples[start:start + batch_size]
             _, _, verts = _forward(model, system, batch, device)
             centroids = _stack(batch, "centroid", verts.device)
+            if model.n_pose_features:
+                centroids = centroids + model.centroid_offset(_stack(batch, "pose_features", verts.device))
             out.extend((verts + centroids[:, None, :]).cpu().numpy())
         model.train(was_training)
     return out
@@ -715,9 +852,9 @@ def load_checkpoint(path, system: poisson.PoissonSystem) -> NJFModel:
     if metadata.get("format") != FORMAT_NAME:
         raise NJFCheckpointError(f"{path} is not an NJF checkpoint (format {metadata.get('format')!r}, expected "
                                  f"{FORMAT_NAME!r}).")
-    if metadata.get("format_version") != str(FORMAT_VERSION):
+    if metadata.get("format_version") not in _READABLE_VERSIONS:
         raise NJFCheckpointError(f"{path} has NJF checkpoint format {metadata.get('format_version')!r}; this code "
-                                 f"reads {FORMAT_VERSION}. Retrain, or use a matching release.")
+                                 f"reads {', '.join(_READABLE_VERSIONS)}. Retrain, or use a matching release.")
     stored = metadata.get("content_sha256", "")
     if stored != _content_hash(tensors, metadata):
         raise NJFCheckpointError(f"{path} fails its content hash: its weights or metadata were modified or "
@@ -734,7 +871,10 @@ def load_checkpoint(path, system: poisson.PoissonSystem) -> NJFModel:
     if metadata.get("face_features") != str(FACE_FEATURES):
         raise NJFCheckpointError(f"{path} uses {metadata.get('face_features')} face features; this code computes "
                                  f"{FACE_FEATURES}. Retrain with this release.")
-    model = NJFModel(config, digest)
+    n_pose = int(tensors["pose_mean"].shape[0]) if "pose_mean" in tensors and tensors["pose_mean"].ndim == 1 else 0
+    model = NJFModel(config, digest, n_pose)
+    if metadata["format_version"] == "1":  # written before the centroid offset: none (X0's centroid)
+        tensors.update({k: v for k, v in model.state_dict().items() if k in _OFFSET_BUFFERS and k not in tensors})
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     got = {k: tuple(v.shape) for k, v in tensors.items()}
     if expected != got:

@@ -527,6 +527,13 @@ class ScanRegistration:
     seconds_njf: float
 
 
+def _translated_pose(pose: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """A copy of a pose vector (J*3 + 3) with `shift` (3,) added to its root translation."""
+    out = np.array(pose, dtype=np.float64)
+    out[-3:] += shift
+    return out
+
+
 def _pose(template, verts: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return skinning.pose_verts(verts, pose, template.weights, template.joint_regressor, template.parents)
 
@@ -558,12 +565,15 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
     points = np.asarray(points, dtype=np.float64)
     fit = project_scan(model.fit_model, points)
     t1 = time.perf_counter()
-    verts = fit.x0
+    verts, pose = fit.x0, np.asarray(fit.pose, dtype=np.float64)
     posed = None
     if model.njf is not None:
         canonical = unpose_scan(model.template, points, fit.x0, fit.pose)
-        sample = njf.prepare_sample(model.system, fit.x0, canonical, config=model.njf.config)
+        sample = njf.prepare_sample(model.system, fit.x0, canonical, pose=fit.pose, config=model.njf.config)
         verts = njf.predict(model.njf, model.system, [sample])[0]
+        # X' moved by f's centroid offset t: posing X' + t with the root translation less t gives the same
+        # posed mesh (joints move with the vertices), so the registration still overlays the scan
+        pose = _translated_pose(pose, -(verts.mean(axis=0) - fit.x0.mean(axis=0)))
     elif model.config.use_njf and model.config.deformer != "njf":  # a non-rigid baseline in place of f
         from bliss_core.baselines import NonRigidConfig, register_nonrigid
 
@@ -571,8 +581,8 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
                                    NonRigidConfig(kind=model.config.deformer))
         verts, posed = result.canonical, result.posed  # posed with X0's joints (see baselines' module doc)
     if posed is None:
-        posed = _pose(model.template, verts, fit.pose)
-    return ScanRegistration(betas=np.asarray(fit.betas), pose=np.asarray(fit.pose), x0=np.asarray(fit.x0),
+        posed = _pose(model.template, verts, pose)
+    return ScanRegistration(betas=np.asarray(fit.betas), pose=pose, x0=np.asarray(fit.x0),
                             verts=np.asarray(verts), posed=posed, fit_chamfer_mm=float(fit.fit_chamfer_mm),
                             converged=bool(fit.converged), message=fit.message, seconds_fit=t1 - t0,
                             seconds_njf=time.perf_counter() - t1)

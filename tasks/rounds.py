@@ -160,7 +160,7 @@ def retrain_njf(workspace: str, number: int, pairs: list[dict]) -> dict:
             for p in used:
                 _, arrays = load_npz(Path(p["path"]))
                 samples.append(njf.prepare_sample(system, arrays["x0"], arrays["scan_canonical"],
-                                                  target=arrays["target"], config=cfg.njf))
+                                                  target=arrays["target"], pose=arrays["pose"], config=cfg.njf))
             init = njf.load_checkpoint(warm[0], system) if warm else None
             with worker_threads(cfg.torch_threads):
                 model, hist = njf.train_njf(system, samples, cfg.njf, init_state=init, progress=False)
@@ -168,7 +168,9 @@ def retrain_njf(workspace: str, number: int, pairs: list[dict]) -> dict:
             njf_version = njf_checkpoint_version(paths.njf)
             history = dict(loss_first=hist["loss"][0], loss_last=hist["loss"][-1], steps=hist["steps"],
                            seconds=hist["seconds"], seconds_per_step=hist["seconds_per_step"],
-                           best_epoch=hist.get("best_epoch"), validation_loss=(hist.get("validation_loss") or [None])[-1])
+                           best_epoch=hist.get("best_epoch"), validation_loss=(hist.get("validation_loss") or [None])[-1],
+                           **{k: hist[k] for k in ("offset_ridge_weight", "offset_loo_rmse_cm",
+                                                   "offset_zero_rmse_cm") if k in hist})
             write_json(paths.njf_info, dict(version=njf_version, inputs=inputs, history=history,
                                             path=str(paths.njf)))
             logger().info(f"round {number}: deformation model trained on {len(samples)} pairs in "

@@ -45,8 +45,8 @@ def _sha256_of(ws, scan_id: str) -> str:
 @task(name="prepare_pair", task_run_name="prepare-pair-{scan_id}", **_NO_CACHE)
 def prepare_pair(workspace: str, number: int, scan_id: str) -> dict:
     """A training pair of f for a registered_deform scan S_X: X0 = g(S_X).x0 with this round's shape space,
-    the scan un-posed with the fitted pose, and the target X (its manual registration), saved as
-    rounds/<n>/pairs/<scan_id>.npz."""
+    the scan un-posed with the fitted pose, the fitted pose, and the target X (its manual registration), saved
+    as rounds/<n>/pairs/<scan_id>.npz."""
     t0 = time.perf_counter()
     ws = open_workspace(workspace)
     cfg = round_config(ws, number)
@@ -54,7 +54,7 @@ def prepare_pair(workspace: str, number: int, scan_id: str) -> dict:
     path = round_paths(ws, number).pair(scan_id)
     sha = _sha256_of(ws, scan_id)
     fit_key = sha256_arrays(np.frombuffer(repr(sorted(cfg.to_dict()["fit"].items())).encode(), np.uint8))
-    expect = dict(scan_id=scan_id, scan_sha256=sha, pca_version=pca_version, fit=fit_key)
+    expect = dict(scan_id=scan_id, scan_sha256=sha, pca_version=pca_version, fit=fit_key, pair_format=2)
     found = load_candidate(path, expect)
     if found is not None:
         meta = found[0]
@@ -71,9 +71,10 @@ def prepare_pair(workspace: str, number: int, scan_id: str) -> dict:
             x0, canonical, fit = deform_pair(fit_model, scan.points)
     except BlissError as exc:
         return _failed(scan_id, exc, "prepare a training pair")
-    key = sha256_arrays(x0.astype(np.float32), canonical.astype(np.float32), target)
+    pose = np.asarray(fit.pose, dtype=np.float64)
+    key = sha256_arrays(x0.astype(np.float32), canonical.astype(np.float32), target, pose)
     meta = dict(expect, key=key, fit_chamfer_mm=fit.fit_chamfer_mm, converged=fit.converged)
-    save_npz(path, meta, x0=x0, scan_canonical=canonical.astype(np.float32), target=target)
+    save_npz(path, meta, x0=x0, scan_canonical=canonical.astype(np.float32), target=target, pose=pose)
     return dict(scan_id=scan_id, status="ok", path=str(path), key=key, fit_chamfer_mm=fit.fit_chamfer_mm,
                 reused=False, seconds=time.perf_counter() - t0)
 

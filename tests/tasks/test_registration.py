@@ -101,3 +101,16 @@ class TestPlanRound:
     def test_works_on_real_empty_tables(self):
         plan = plan_round(tables.SCANS.empty_table().to_pandas(), tables.REGISTRATIONS.empty_table().to_pandas(), 1)
         assert plan.r_pca == () and plan.pending == ()
+
+
+def test_a_canonical_shift_with_the_opposite_root_translation_poses_the_same(template):
+    """register_points moves X' by f's centroid offset and the pose's root translation back: same posed mesh."""
+    from bliss_core.registration import _pose, _translated_pose
+
+    rng = np.random.default_rng(3)
+    pose = np.concatenate([0.2 * rng.standard_normal(3 * template.n_joints), [0.1, -0.2, 0.9]])
+    shift = np.array([0.012, -0.008, 0.015])
+    before = _pose(template, template.verts, pose)
+    after = _pose(template, template.verts + shift, _translated_pose(pose, -shift))
+    np.testing.assert_allclose(after, before, atol=1e-9)
+    assert np.abs(_pose(template, template.verts + shift, pose) - before).max() > 0.01  # without it: moved

@@ -16,7 +16,7 @@ Prints the machine, then
    10-minute budget. --long F also trains F x epochs and compares.
 3. --real: the round's own path instead of stand-ins. A PCA (k = 11) of the registered_pca manual
    registrations (as tasks/rounds.py rebuild_pca); pairs from g(S) exactly as tasks/scans.py prepare_pair
-   (`registration.deform_pair`, with the fitted pose for the centroid offset), the pairs whose fit failed
+   (`registration.deform_pair`, with the fitted pose for the pose correction), the pairs whose fit failed
    left out as retrain_njf does; the eval scans
    registered and scored exactly as evaluate_scan (`register_points`, `evaluate_registration`). Prints eval
    v2v (cm) PCA only vs PCA + NJF, median and mean, and the training time.
@@ -163,9 +163,11 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
     if history["validation_loss"]:
         print(f"  validation loss: before {history['initial_validation_loss']:.2f}, best "
               f"{min(history['validation_loss']):.2f}")
-    if history.get("offset_ridge_weight") is not None:
-        print(f"  centroid offset: ridge weight {history['offset_ridge_weight']:g}, leave-one-out RMS "
-              f"{history['offset_loo_rmse_cm']:.2f} cm vs {history['offset_zero_rmse_cm']:.2f} cm for no offset")
+    if "x0_rmse_cm" in history:
+        weight = history["correction_ridge_weight"]
+        print(f"  pose correction: ridge weight {'none' if weight is None else f'{weight:g}'}; RMS vertex error "
+              f"over the pairs {history['x0_rmse_cm']:.2f} cm for X0, {history['correction_loo_rmse_cm']:.2f} cm "
+              "with the leave-one-out correction")
     round_model = registration.RoundModel(template, fit_model, system, model, cfg, "bm_njf-real")
     rows, njf_s = [], []
     for scan_id in ids("eval")[:eval_limit]:

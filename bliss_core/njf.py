@@ -7,18 +7,17 @@ f maps the PCA fit X0 (V, 3, canonical pose) and the scan S to a registration X'
 with J_t(X0) the Jacobian of X0 on face t of the source mesh of a `PoissonSystem` (the template), B_t that
 face's tangent frame (3, 2) and A_t (3, 2) the predicted change of the Jacobian's in-plane part (its normal
 part would drop out of the solve anyway). The MLP's last layer starts at zero, so an untrained model returns
-X0 exactly (to float64 rounding of the solve). The solve fixes X' up to a translation, and the losses are centred,
-so the network never sees where the body sits; X' gets the centroid of X0 plus an offset predicted from the fitted
-pose (below).
+X0 exactly (to float64 rounding of the solve). The solve fixes X' up to a translation and the losses are centred;
+X' gets the centroid of X0, moved by the pose correction:
 
-Centroid offset (`fit_centroid_offset`): the projection g trades shape for pose (a bent knee for a shorter
-shin), so the centroid of X0 relative to the root joint is off by about 1 cm per axis, and that offset follows
-the fitted pose. A ridge regression from the pose's joint rotations (root excluded: it only places the scan)
-to centroid(X) - centroid(X0) is fitted in closed form on the training pairs, its ridge weight picked by exact
-leave-one-out error; when no weight beats a zero offset, the offset is zero (X0's centroid). Measured on
-data/demo (benchmarks/bm_njf.py --real: 19 pairs with X0 = g(S), 30 eval scans): eval v2v mean 2.941 cm with PCA
-only, 2.842 with f; without the offset f tied PCA only (2.943). A posed registration is unchanged by the offset:
-register_points moves the root translation of the pose back by it.
+Pose correction (`fit_pose_correction`): the projection g trades shape for pose (a bent knee for a shorter shin,
+the centroid off by about 1 cm per axis), and that error of X0 follows the fitted pose. A ridge regression
+from the pose's joint rotations (root excluded: it only places the scan) to the per-vertex residual X - X0 is
+fitted in closed form on the training pairs, its ridge weight picked by exact leave-one-out error (none, when
+no weight beats a zero correction), and added to the output: X' = Poisson(P) + mean(X0) + C(pose). The
+network is trained on what the correction leaves, X - C_loo(pose) (each pair's leave-one-out correction, so
+it sees the error a new scan will have). Measured on data/demo (benchmarks/bm_njf.py --real: 19 pairs with
+X0 = g(S), 30 eval scans): see docs/BENCHMARKS.md; without it the network tied PCA only (2.943 vs 2.941 cm).
 
 Inputs are plain arrays (no dependency on the projection fit g):
 - x0 (V, 3): the canonical PCA fit, metres.
@@ -83,13 +82,13 @@ from bliss_core.errors import BlissError, ConfigError
 
 __all__ = [
     "FACE_FEATURES",
-    "CentroidOffset",
+    "PoseCorrection",
     "NJFCheckpointError",
     "NJFConfig",
     "NJFModel",
     "Sample",
     "face_features",
-    "fit_centroid_offset",
+    "fit_pose_correction",
     "load_checkpoint",
     "pose_features",
     "predict",
@@ -99,9 +98,9 @@ __all__ = [
 ]
 
 FORMAT_NAME = "bliss-njf"
-FORMAT_VERSION = 2  # 2: the centroid-offset regression (pose_* / offset_* buffers)
-_READABLE_VERSIONS = ("1", "2")  # a version-1 checkpoint loads as a model without a centroid offset
-_OFFSET_BUFFERS = ("pose_mean", "pose_scale", "offset_weights", "offset_bias")
+FORMAT_VERSION = 2  # 2: the pose correction (pose_* / correction_* buffers)
+_READABLE_VERSIONS = ("1", "2")  # a version-1 checkpoint loads as a model without a pose correction
+_CORRECTION_BUFFERS = ("pose_mean", "pose_scale", "correction_basis", "correction_coefficients", "correction_bias")
 FACE_FEATURES = 34
 """C: per-face features written by `face_features` (12 of X0's geometry + 22 of scan evidence)."""
 _DEVICES = ("auto", "cpu", "cuda")
@@ -260,7 +259,7 @@ class Sample:
     relative to `centroid`; base_jacobians (F, 3, 3) float64: J(X0); base_tangent (F, 3, 2): J(X0) B;
     centroid (3,) float64: mean of X0; pose_features (D,) float64: the fitted pose's joint rotations without
     the root's (D = 0 without a pose). With a target X: target (V, 3) float64 centred, target_tangent
-    (F, 3, 2): J(X) B, target_offset (3,): centroid(X) - centroid(X0); else None. n_neighbours, n_scan_points, n_shape_points, smoothing_steps,
+    (F, 3, 2): J(X) B, residual (V, 3) float64: X - X0; else None. n_neighbours, n_scan_points, n_shape_points, smoothing_steps,
     max_offset_m: the settings the sample was prepared with; topology: digest of the template's faces.
     """
 
@@ -273,7 +272,7 @@ class Sample:
     pose_features: torch.Tensor
     target: torch.Tensor | None
     target_tangent: torch.Tensor | None
-    target_offset: torch.Tensor | None
+    residual: torch.Tensor | None
     n_neighbours: int
     n_scan_points: int
     n_shape_points: int
@@ -374,8 +373,8 @@ def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=Non
     system: the Poisson system of the template (source mesh of every sample). x0 (V, 3): the canonical PCA
     fit. scan_canonical (P, 3): the scan's points un-posed into the canonical frame by the caller
     (`skinning.unpose_points`). target (V, 3) or None: the ground-truth canonical registration X, for
-    training. pose (J*3 + 3,) or None: the fitted pose of g(S), input of the centroid offset (a model that
-    predicts an offset needs it). config: the settings of the inputs (n_neighbours, n_scan_points, n_shape_points,
+    training. pose (J*3 + 3,) or None: the fitted pose of g(S), input of the pose correction (a model with
+    one needs it). config: the settings of the inputs (n_neighbours, n_scan_points, n_shape_points,
     smoothing_steps, max_offset_m, seed); use the model's config. Raises ValueError on malformed input.
     """
     config = NJFConfig() if config is None else config
@@ -394,18 +393,18 @@ def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=Non
     base = poisson.jacobians(system, x0)
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
     f64 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
-    tgt = tgt_tangent = tgt_offset = None
+    tgt = tgt_tangent = residual = None
     if target is not None:
         tgt = _as_verts("target", target, system.n_verts)
         tgt_tangent = f64(poisson.jacobians(system, tgt) @ system.frames)
-        tgt_offset = f64(tgt.mean(axis=0) - centroid)
+        residual = f64(tgt - x0)
         tgt = f64(tgt - tgt.mean(axis=0))
     settings = _sample_settings(config)
     return Sample(face_features=f32(feats), shape_points=f32(x0[shape_idx] - centroid),
                   scan_points=f32(scan[scan_idx] - centroid), base_jacobians=f64(base),
                   base_tangent=f64(base @ system.frames), centroid=f64(centroid),
                   pose_features=f64(np.zeros(0) if pose is None else pose_features(pose)), target=tgt,
-                  target_tangent=tgt_tangent, target_offset=tgt_offset, n_neighbours=settings[0], n_scan_points=settings[1],
+                  target_tangent=tgt_tangent, residual=residual, n_neighbours=settings[0], n_scan_points=settings[1],
                   n_shape_points=settings[2], smoothing_steps=settings[3], max_offset_m=settings[4],
                   topology=topology_digest(system))
 
@@ -431,11 +430,12 @@ class NJFModel(nn.Module):
 
     Buffers feature_mean / feature_std (C,) standardize the face features (set from the training pairs by
     `train_njf`). The last layer is zero at construction: A = 0, so the solve returns X0. Buffers pose_mean,
-    pose_scale (D,), offset_weights (D, 3), offset_bias (3,) (float64) hold the centroid offset
-    (`fit_centroid_offset`); zero at construction, and D = 0 for a model without one.
+    pose_scale (D,), correction_basis (R, D), correction_coefficients (R, 3V) and correction_bias (3V,) hold the
+    pose correction (`PoseCorrection`); empty (D = 0) for a model without one.
     """
 
-    def __init__(self, config: NJFConfig, topology: str = "", n_pose_features: int = 0):
+    def __init__(self, config: NJFConfig, topology: str = "", n_pose_features: int = 0, correction_rank: int = 0,
+                 n_verts: int = 0):
         super().__init__()
         self.config = config
         self.topology = topology  # digest of the template the model was trained for ("" = not yet trained)
@@ -450,20 +450,25 @@ class NJFModel(nn.Module):
         nn.init.zeros_(self.head.bias)
         self.register_buffer("feature_mean", torch.zeros(FACE_FEATURES))
         self.register_buffer("feature_std", torch.ones(FACE_FEATURES))
-        d = int(n_pose_features)
-        self.register_buffer("pose_mean", torch.zeros(d, dtype=torch.float64))
-        self.register_buffer("pose_scale", torch.ones(d, dtype=torch.float64))
-        self.register_buffer("offset_weights", torch.zeros(d, 3, dtype=torch.float64))
-        self.register_buffer("offset_bias", torch.zeros(3, dtype=torch.float64))
+        self.set_pose_correction(PoseCorrection.empty(int(n_pose_features), int(correction_rank), int(n_verts)))
+
+    def set_pose_correction(self, c: "PoseCorrection") -> None:
+        as64 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
+        for name, value in (("pose_mean", c.mean), ("pose_scale", c.scale), ("correction_basis", c.basis),
+                            ("correction_bias", c.bias)):
+            self.register_buffer(name, as64(value))
+        self.register_buffer("correction_coefficients",
+                             torch.from_numpy(np.ascontiguousarray(c.coefficients, dtype=np.float32)))
 
     @property
     def n_pose_features(self) -> int:
         return int(self.pose_mean.shape[0])
 
-    def centroid_offset(self, pose_features: torch.Tensor) -> torch.Tensor:
-        """(B, D) pose features -> (B, 3) offset of X' from the centroid of X0, metres."""
-        z = (pose_features.to(self.pose_mean) - self.pose_mean) / self.pose_scale
-        return z @ self.offset_weights + self.offset_bias
+    def pose_correction(self, pose_features: torch.Tensor) -> torch.Tensor:
+        """(B, D) pose features -> (B, V, 3) correction C(pose) of X0, metres (float64)."""
+        z = (pose_features.to(self.pose_mean) - self.pose_mean) / self.pose_scale  # constant features: scale inf
+        flat = (z @ self.correction_basis.T) @ self.correction_coefficients.double() + self.correction_bias
+        return flat.reshape(len(pose_features), -1, 3)
 
     def forward(self, face_features: torch.Tensor, shape_points: torch.Tensor,
                 scan_points: torch.Tensor, feature_noise: torch.Tensor | None = None) -> torch.Tensor:
@@ -516,78 +521,100 @@ def losses(config: NJFConfig, samples, deltas: torch.Tensor, verts: torch.Tensor
 
 
 # --------------------------------------------------------------------------------------------------------
-# The centroid offset: ridge regression from the fitted pose, in closed form
+# The pose correction: ridge regression from the fitted pose to X - X0, in closed form
 
 RIDGE_WEIGHTS = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1e3, 1e4, 1e5)
-"""Candidate ridge weights (on standardized pose features) for `fit_centroid_offset`."""
+"""Candidate ridge weights (on standardized pose features) for `fit_pose_correction`."""
 
 
 @dataclass(frozen=True)
-class CentroidOffset:
-    """offset = ((features - mean) / scale) @ weights + bias (metres); weights and bias zero when no ridge
-    weight beats a zero offset in leave-one-out error. loo_rmse_m / zero_rmse_m: root mean square of the
-    leave-one-out residual of the chosen fit / of a zero offset over the pairs; ridge_weight: the chosen one
-    (None: zero offset)."""
+class PoseCorrection:
+    """C(f) = (((f - mean) / scale) @ basis.T) @ coefficients + bias, reshaped to (V, 3), metres; f the (D,)
+    pose features. scale is inf for features that were constant on the pairs (no weight). basis (R, D) and
+    coefficients (R, 3V) are the ridge solution in the pairs' principal directions (R <= number of pairs).
+    ridge_weight None: no weight beat a zero correction (R = 0, bias 0). loo_rmse_m / zero_rmse_m: RMS
+    per-vertex error over the pairs of X0 + the leave-one-out correction / of X0. loo (N, V, 3): each pair's
+    leave-one-out correction (or None)."""
 
     mean: np.ndarray
     scale: np.ndarray
-    weights: np.ndarray
+    basis: np.ndarray
+    coefficients: np.ndarray
     bias: np.ndarray
-    ridge_weight: float | None
-    loo_rmse_m: float
-    zero_rmse_m: float
+    ridge_weight: float | None = None
+    loo_rmse_m: float = math.nan
+    zero_rmse_m: float = math.nan
+    loo: np.ndarray | None = None
+
+    @classmethod
+    def empty(cls, n_features: int, rank: int = 0, n_verts: int = 0) -> "PoseCorrection":
+        return cls(np.zeros(n_features), np.ones(n_features), np.zeros((rank, n_features)),
+                   np.zeros((rank, 3 * n_verts)), np.zeros(3 * n_verts if n_features else 0))
 
 
-def fit_centroid_offset(features, offsets, ridge_weights=RIDGE_WEIGHTS) -> CentroidOffset:
-    """Ridge regression of offsets (N, 3) on features (N, D), with an unpenalized intercept; the ridge weight
-    of `ridge_weights` with the lowest exact leave-one-out error (hat-matrix shortcut) is kept if it beats a
-    zero offset, else the offset is zero. Constant features get zero weight. Fewer than 3 pairs: zero."""
+def fit_pose_correction(features, residuals, ridge_weights=RIDGE_WEIGHTS) -> PoseCorrection:
+    """Ridge regression of residuals (N, V, 3) (X - X0) on pose features (N, D), with an unpenalized intercept;
+    the weight of `ridge_weights` with the lowest exact leave-one-out error (hat-matrix shortcut) is kept if it
+    beats a zero correction, else the correction is zero. Fewer than 3 pairs: zero."""
     F = np.asarray(features, dtype=np.float64)
-    Y = np.asarray(offsets, dtype=np.float64)
+    Y = np.asarray(residuals, dtype=np.float64)
     n, d = F.shape
+    n_verts = Y.shape[1]
+    Y = Y.reshape(n, -1)
     zero_mse = float((Y ** 2).sum(1).mean()) if n else 0.0
-    none = CentroidOffset(np.zeros(d), np.ones(d), np.zeros((d, 3)), np.zeros(3), None, math.sqrt(zero_mse),
-                          math.sqrt(zero_mse))
+    zero = dataclasses.replace(PoseCorrection.empty(d, 0, n_verts), loo_rmse_m=math.sqrt(zero_mse / n_verts),
+                               zero_rmse_m=math.sqrt(zero_mse / n_verts))
     if n < 3:
-        return none
+        return zero
     mean, std = F.mean(0), F.std(0)
-    scale = np.where(std > 1e-9, std, 1.0)
-    A = np.where(std > 1e-9, (F - mean) / scale, 0.0)  # (N, D), centred
+    varies = std > 1e-9
+    scale = np.where(varies, std, np.inf)
+    A = np.where(varies, (F - mean) / np.where(varies, std, 1.0), 0.0)  # (N, D), centred
     y_mean = Y.mean(0)
+    Yc = Y - y_mean
     U, sv, Vt = np.linalg.svd(A, full_matrices=False)
-    best = (zero_mse, None)
+    keep = sv > 1e-9 * max(sv.max(initial=0.0), 1.0)
+    U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
+    UtY = U.T @ Yc  # (R, 3V)
+    best = (zero_mse, None, None)
     for lam in ridge_weights:
         shrink = sv ** 2 / (sv ** 2 + lam)
         hat_diag = (U ** 2) @ shrink + 1.0 / n  # diagonal of the hat matrix, intercept included
-        fitted = U @ (shrink[:, None] * (U.T @ (Y - y_mean))) + y_mean
-        loo = (Y - fitted) / (1.0 - hat_diag)[:, None]
-        mse = float((loo ** 2).sum(1).mean())
+        loo_residual = (Yc - U @ (shrink[:, None] * UtY)) / (1.0 - hat_diag)[:, None]
+        mse = float((loo_residual ** 2).sum(1).mean())
         if mse < best[0]:
-            best = (mse, lam)
+            best = (mse, lam, loo_residual)
     if best[1] is None:
-        return none
+        return zero
     lam = best[1]
-    weights = Vt.T @ ((sv / (sv ** 2 + lam))[:, None] * (U.T @ (Y - y_mean)))  # (D, 3)
-    return CentroidOffset(mean, scale, weights, y_mean, float(lam), math.sqrt(best[0]), math.sqrt(zero_mse))
+    return PoseCorrection(mean, scale, Vt, (sv / (sv ** 2 + lam))[:, None] * UtY, y_mean, float(lam),
+                          math.sqrt(best[0] / n_verts), math.sqrt(zero_mse / n_verts),
+                          (Y - best[2]).reshape(n, n_verts, 3))
 
 
-def _fit_offset_into(model: NJFModel, samples: list) -> dict:
-    """Fit the centroid offset on all pairs (when each has pose features) into the model's buffers."""
+def _fit_correction_into(model: NJFModel, system, samples: list) -> tuple[list, dict]:
+    """Fit the pose correction on all pairs (when each has pose features) into the model; returns the samples
+    with targets less their leave-one-out correction (what the network learns) and figures for the history."""
     dims = {int(s.pose_features.shape[0]) for s in samples}
     if dims == {0}:
-        return {}
+        return samples, {}
     if len(dims) != 1:
         raise ValueError(f"the samples' poses differ in length ({sorted(dims)} features): some were prepared "
                          "without pose= or for another skeleton; prepare them all alike.")
-    fit = fit_centroid_offset(torch.stack([s.pose_features for s in samples]).numpy(),
-                              torch.stack([s.target_offset for s in samples]).numpy())
-    d = dims.pop()
-    for name, value in (("pose_mean", fit.mean), ("pose_scale", fit.scale), ("offset_weights", fit.weights),
-                        ("offset_bias", fit.bias)):
-        setattr(model, name, torch.from_numpy(np.ascontiguousarray(value, dtype=np.float64)))
-    assert model.n_pose_features == d
-    return dict(offset_ridge_weight=fit.ridge_weight, offset_loo_rmse_cm=100 * fit.loo_rmse_m,
-                offset_zero_rmse_cm=100 * fit.zero_rmse_m)
+    fit = fit_pose_correction(torch.stack([s.pose_features for s in samples]).numpy(),
+                              torch.stack([s.residual for s in samples]).numpy())
+    model.set_pose_correction(fit)
+    info = dict(correction_ridge_weight=fit.ridge_weight, correction_loo_rmse_cm=100 * fit.loo_rmse_m,
+                x0_rmse_cm=100 * fit.zero_rmse_m)
+    if fit.loo is None:
+        return samples, info
+    out = []
+    for s, c in zip(samples, fit.loo):
+        out.append(dataclasses.replace(
+            s, target=s.target - torch.from_numpy(c - c.mean(axis=0)),
+            target_tangent=s.target_tangent - torch.from_numpy(poisson.jacobians(system, c) @ system.frames),
+            residual=s.residual - torch.from_numpy(c)))
+    return out, info
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -634,10 +661,19 @@ def _check_samples(system, samples, config: NJFConfig, need_target: bool) -> lis
     return samples
 
 
-def _seeded_model(config: NJFConfig, topology: str, n_pose_features: int = 0) -> NJFModel:
+def _correction_shape(tensors) -> tuple[int, int, int]:
+    """(n_pose_features, correction_rank, n_verts) of a state dict's pose-correction buffers ((0, 0, 0): none)."""
+    if "pose_mean" not in tensors or "correction_coefficients" not in tensors:
+        return 0, 0, 0
+    n_verts = int(tensors["correction_bias"].shape[0]) // 3 if "correction_bias" in tensors else 0
+    return int(tensors["pose_mean"].shape[0]), int(tensors["correction_coefficients"].shape[0]), n_verts
+
+
+def _seeded_model(config: NJFConfig, topology: str, n_pose_features: int = 0, correction_rank: int = 0,
+                  n_verts: int = 0) -> NJFModel:
     with torch.random.fork_rng(devices=[]):  # the caller's global RNG is left as it was
         torch.manual_seed(config.seed)
-        return NJFModel(config, topology, n_pose_features)
+        return NJFModel(config, topology, n_pose_features, correction_rank, n_verts)
 
 
 def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None = None, init_state=None,
@@ -665,8 +701,7 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
         state = None
         if init_state is not None:
             state = init_state.state_dict() if isinstance(init_state, nn.Module) else init_state
-        n_pose = int(state["pose_mean"].shape[0]) if state is not None and "pose_mean" in state else 0
-        model = _seeded_model(config, topology_digest(system), n_pose)
+        model = _seeded_model(config, topology_digest(system), *_correction_shape(state or {}))
         if state is not None:
             try:
                 model.load_state_dict(state, strict=True)
@@ -676,7 +711,7 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
             feats = torch.cat([s.face_features for s in samples]).double()
             model.feature_mean.copy_(feats.mean(0).float())
             model.feature_std.copy_(feats.std(0).clamp_min(1e-8).float())
-        offset_info = _fit_offset_into(model, samples)  # closed form, refitted on every training
+        samples, correction_info = _fit_correction_into(model, system, samples)  # closed form, every training
         model.to(device)
         rng = np.random.default_rng(config.seed)
         train, held_out = _split_validation(samples, config.validation_fraction, rng)
@@ -727,7 +762,7 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     history.update(seconds=time.perf_counter() - t_start, seconds_per_step=float(statistics.median(step_times)),
                    steps=len(step_times), best_epoch=best[1] if held_out else config.epochs,
                    n_train=len(train), n_validation=len(held_out), device=str(device), threads=config.threads,
-                   **offset_info)
+                   **correction_info)
     return model, history
 
 
@@ -753,8 +788,8 @@ def _validation_loss(model: NJFModel, system, samples: list, config: NJFConfig, 
 
 
 def predict(model: NJFModel, system: poisson.PoissonSystem, samples, batch_size: int = 8) -> list[np.ndarray]:
-    """X' = f(X0, S) for each sample: a list of (V, 3) float64 arrays, canonical, with X0's centroid plus the
-    model's centroid offset (zero for a model without one; a model with one needs samples prepared with pose=).
+    """X' = f(X0, S) for each sample: a list of (V, 3) float64 arrays, canonical, with X0's centroid, plus the
+    model's pose correction (none for a model without one; a model with one needs samples prepared with pose=).
 
     No gradient tracking; samples are processed `batch_size` at a time (same results as one by one, to
     float32 rounding).
@@ -771,7 +806,7 @@ def predict(model: NJFModel, system: poisson.PoissonSystem, samples, batch_size:
         bad = [i for i, s in enumerate(samples) if s.pose_features.shape[0] != model.n_pose_features]
         if bad:
             raise ValueError(f"samples {bad[:5]} have {samples[bad[0]].pose_features.shape[0]} pose features, the "
-                             f"model's centroid offset takes {model.n_pose_features}; prepare them with "
+                             f"model's pose correction takes {model.n_pose_features}; prepare them with "
                              "pose=<the fitted pose>.")
     device = next(model.parameters()).device
     out = []
@@ -781,10 +816,10 @@ def predict(model: NJFModel, system: poisson.PoissonSystem, samples, batch_size:
         for start in range(0, len(samples), batch_size):
             batch = samples[start:start + batch_size]
             _, _, verts = _forward(model, system, batch, device)
-            centroids = _stack(batch, "centroid", verts.device)
+            verts = verts + _stack(batch, "centroid", verts.device)[:, None, :]
             if model.n_pose_features:
-                centroids = centroids + model.centroid_offset(_stack(batch, "pose_features", verts.device))
-            out.extend((verts + centroids[:, None, :]).cpu().numpy())
+                verts = verts + model.pose_correction(_stack(batch, "pose_features", verts.device))
+            out.extend(verts.cpu().numpy())
         model.train(was_training)
     return out
 
@@ -871,10 +906,12 @@ def load_checkpoint(path, system: poisson.PoissonSystem) -> NJFModel:
     if metadata.get("face_features") != str(FACE_FEATURES):
         raise NJFCheckpointError(f"{path} uses {metadata.get('face_features')} face features; this code computes "
                                  f"{FACE_FEATURES}. Retrain with this release.")
-    n_pose = int(tensors["pose_mean"].shape[0]) if "pose_mean" in tensors and tensors["pose_mean"].ndim == 1 else 0
-    model = NJFModel(config, digest, n_pose)
-    if metadata["format_version"] == "1":  # written before the centroid offset: none (X0's centroid)
-        tensors.update({k: v for k, v in model.state_dict().items() if k in _OFFSET_BUFFERS and k not in tensors})
+    try:
+        model = NJFModel(config, digest, *_correction_shape(tensors))
+    except (ValueError, IndexError, RuntimeError) as exc:
+        raise NJFCheckpointError(f"{path} holds a malformed pose correction ({exc}).") from None
+    if metadata["format_version"] == "1":  # written before the pose correction: none
+        tensors.update({k: v for k, v in model.state_dict().items() if k in _CORRECTION_BUFFERS and k not in tensors})
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     got = {k: tuple(v.shape) for k, v in tensors.items()}
     if expected != got:

@@ -571,8 +571,9 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
         canonical = unpose_scan(model.template, points, fit.x0, fit.pose)
         sample = njf.prepare_sample(model.system, fit.x0, canonical, pose=fit.pose, config=model.njf.config)
         verts = njf.predict(model.njf, model.system, [sample])[0]
-        # X' moved by f's centroid offset t: posing X' + t with the root translation less t gives the same
-        # posed mesh (joints move with the vertices), so the registration still overlays the scan
+        # f's pose correction reshapes X0 and moves its centroid by t; the root translation moves back by t, so
+        # the body stays where g placed it (a pure shift of X' with it poses to the same mesh: the joints move
+        # with the vertices)
         pose = _translated_pose(pose, -(verts.mean(axis=0) - fit.x0.mean(axis=0)))
     elif model.config.use_njf and model.config.deformer != "njf":  # a non-rigid baseline in place of f
         from bliss_core.baselines import NonRigidConfig, register_nonrigid

@@ -169,8 +169,8 @@ def retrain_njf(workspace: str, number: int, pairs: list[dict]) -> dict:
             history = dict(loss_first=hist["loss"][0], loss_last=hist["loss"][-1], steps=hist["steps"],
                            seconds=hist["seconds"], seconds_per_step=hist["seconds_per_step"],
                            best_epoch=hist.get("best_epoch"), validation_loss=(hist.get("validation_loss") or [None])[-1],
-                           **{k: hist[k] for k in ("offset_ridge_weight", "offset_loo_rmse_cm",
-                                                   "offset_zero_rmse_cm") if k in hist})
+                           **{k: hist[k] for k in ("correction_ridge_weight", "correction_loo_rmse_cm",
+                                                   "x0_rmse_cm") if k in hist})
             write_json(paths.njf_info, dict(version=njf_version, inputs=inputs, history=history,
                                             path=str(paths.njf)))
             logger().info(f"round {number}: deformation model trained on {len(samples)} pairs in "

@@ -409,62 +409,67 @@ def test_pairs_with_a_failed_fit_are_not_used_for_training():
     assert not njf_pair_usable(1.9 * ceiling, cfg) and not njf_pair_usable(float("nan"), cfg)
 
 
-# ---- the centroid offset (ridge regression from the fitted pose) ------------------------------------------
+# ---- the pose correction (ridge regression from the fitted pose to X - X0) ----------------------------------
 
-def test_centroid_offset_recovers_a_linear_relation():
+def test_pose_correction_recovers_a_linear_relation():
     rng = np.random.default_rng(0)
     features = rng.standard_normal((40, 6))
     features[:, 5] = 0.3  # a constant column (a joint the fit never moves) gets no weight
-    true_w, true_b = 0.01 * rng.standard_normal((6, 3)), np.array([0.002, -0.004, 0.003])
+    true_w, true_b = 0.01 * rng.standard_normal((6, 12, 3)), 0.003 * rng.standard_normal((12, 3))
     true_w[5] = 0.0
-    offsets = features @ true_w + true_b + 1e-4 * rng.standard_normal((40, 3))
-    fit = njf.fit_centroid_offset(features, offsets)
+    residuals = np.einsum("nd,dvk->nvk", features, true_w) + true_b + 1e-4 * rng.standard_normal((40, 12, 3))
+    fit = njf.fit_pose_correction(features, residuals)
     assert fit.ridge_weight is not None and fit.loo_rmse_m < 0.1 * fit.zero_rmse_m
-    assert fit.weights[5].tolist() == [0.0, 0.0, 0.0]
+    assert np.isinf(fit.scale[5]) and fit.loo.shape == (40, 12, 3)
     new = rng.standard_normal((10, 6))
     new[:, 5] = 0.3
-    predicted = ((new - fit.mean) / fit.scale) @ fit.weights + fit.bias
-    np.testing.assert_allclose(predicted, new @ true_w + true_b, atol=2e-3 * np.abs(true_w).max() / 0.01)
+    model = njf.NJFModel(tiny_config(), "", *njf._correction_shape(
+        {"pose_mean": fit.mean, "correction_coefficients": fit.coefficients, "correction_bias": fit.bias}))
+    model.set_pose_correction(fit)
+    predicted = model.pose_correction(torch.from_numpy(new)).numpy()
+    expected = np.einsum("nd,dvk->nvk", new, true_w) + true_b
+    assert np.abs(predicted - expected).max() < 0.05 * np.abs(expected).max()
 
 
-def test_centroid_offset_is_zero_without_evidence():
+def test_pose_correction_is_zero_without_evidence():
     rng = np.random.default_rng(1)
-    few = njf.fit_centroid_offset(rng.standard_normal((2, 4)), rng.standard_normal((2, 3)))
-    assert few.ridge_weight is None and not few.weights.any() and not few.bias.any()
-    # zero-mean noise unrelated to the features: nothing beats a zero offset in leave-one-out error
-    noise = njf.fit_centroid_offset(rng.standard_normal((12, 30)), 0.01 * rng.standard_normal((12, 3)))
+    few = njf.fit_pose_correction(rng.standard_normal((2, 4)), rng.standard_normal((2, 5, 3)))
+    assert few.ridge_weight is None and few.basis.shape == (0, 4) and not few.bias.any() and few.loo is None
+    # zero-mean noise unrelated to the features: the leave-one-out error never exceeds a zero correction's
+    noise = njf.fit_pose_correction(rng.standard_normal((12, 30)), 0.01 * rng.standard_normal((12, 5, 3)))
     assert noise.loo_rmse_m <= noise.zero_rmse_m
-    if noise.ridge_weight is None:
-        assert not noise.weights.any()
 
 
 def posed_pairs(system: po.PoissonSystem, n: int, n_joints: int = 3):
-    """n pairs (x0, scan, target, pose): the target is X0 shifted by 0.05 m x (the second joint's first angle)."""
+    """n pairs (x0, scan, target, pose): the target is X0 scaled along x by 1 + 0.3 x (the second joint's
+    first angle), a shape error that follows the pose."""
     rng = np.random.default_rng(7)
     out = []
-    for x0, scan, _ in make_pairs(system, n):
+    for x0, _, _ in make_pairs(system, n):
         pose = np.concatenate([0.1 * rng.standard_normal(3 * n_joints), rng.standard_normal(3)])
-        shift = np.array([0.05 * pose[3], 0.0, 0.0])
-        out.append((x0, scan + shift, x0 + shift, pose))
+        target = x0 * np.array([1.0 + 0.3 * pose[3], 1.0, 1.0])
+        out.append((x0, surface_points(target, system.faces, 500, n), target, pose))
     return out
 
 
-def test_training_fits_the_centroid_offset_and_predict_applies_it(sphere, tmp_path):
+def test_training_fits_the_pose_correction_and_predict_applies_it(sphere, tmp_path):
     cfg = tiny_config(epochs=1)
-    pairs = posed_pairs(sphere, 20)
-    samples = [njf.prepare_sample(sphere, x0, scan, target, pose=pose, config=cfg) for x0, scan, target, pose in pairs]
+    samples = [njf.prepare_sample(sphere, x0, scan, target, pose=pose, config=cfg)
+               for x0, scan, target, pose in posed_pairs(sphere, 20)]
     model, history = njf.train_njf(sphere, samples, cfg, progress=False)
-    assert model.n_pose_features == 3 * 3 - 3 and history["offset_ridge_weight"] is not None
-    assert history["offset_loo_rmse_cm"] < 0.5 * history["offset_zero_rmse_cm"]
-    x0, scan, target, pose = posed_pairs(sphere, 21)[-1]
+    assert model.n_pose_features == 3 * 3 - 3 and history["correction_ridge_weight"] is not None
+    assert history["correction_loo_rmse_cm"] < 0.5 * history["x0_rmse_cm"]
+    x0, _, _, pose = posed_pairs(sphere, 21)[-1]
+    pose[3] = 0.5  # a new scan whose X0 is 15 % short along x
+    target = x0 * np.array([1.15, 1.0, 1.0])
+    scan = surface_points(target, sphere.faces, 500, 21)
     new = njf.prepare_sample(sphere, x0, scan, pose=pose, config=cfg)
     (pred,) = njf.predict(model, sphere, [new])
-    shift = pred.mean(0) - x0.mean(0)
-    assert abs(shift[0] - 0.05 * pose[3]) < 0.3 * abs(0.05 * pose[3]) + 1e-3 and np.abs(shift[1:]).max() < 1e-3
-    # the offset is part of the checkpoint
+    assert np.abs(pred - target).mean() < 0.2 * np.abs(x0 - target).mean()
+    # the correction is part of the checkpoint
     loaded = njf.load_checkpoint(njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors"), sphere)
     np.testing.assert_array_equal(njf.predict(loaded, sphere, [new])[0], pred)
-    # a model with an offset needs the pose of each sample
+    # a model with a correction needs the pose of each sample
     with pytest.raises(ValueError, match="pose"):
         njf.predict(model, sphere, [njf.prepare_sample(sphere, x0, scan, config=cfg)])
 
@@ -477,11 +482,11 @@ def test_pose_features_drop_root_rotation_and_translation():
 
 
 def test_a_version_1_checkpoint_loads_without_a_centroid_offset(sphere, samples, trained, tmp_path):
-    """Rounds trained before the centroid offset keep working: their checkpoints load with a zero offset."""
+    """Rounds trained before the pose correction keep working: their checkpoints load without one."""
     from safetensors.torch import save_file
 
     model, _ = trained
-    tensors = {k: v.contiguous() for k, v in model.state_dict().items() if k not in njf._OFFSET_BUFFERS}
+    tensors = {k: v.contiguous() for k, v in model.state_dict().items() if k not in njf._CORRECTION_BUFFERS}
     meta = {"format": njf.FORMAT_NAME, "format_version": "1", "config": model.config.to_json(),
             "topology": model.topology, "face_features": str(njf.FACE_FEATURES)}
     meta["content_sha256"] = njf._content_hash(tensors, meta)

@@ -104,7 +104,7 @@ class TestPlanRound:
 
 
 def test_a_canonical_shift_with_the_opposite_root_translation_poses_the_same(template):
-    """register_points moves X' by f's centroid offset and the pose's root translation back: same posed mesh."""
+    """register_points moves the pose's root translation back by the shift of X' that f's pose correction makes."""
     from bliss_core.registration import _pose, _translated_pose
 
     rng = np.random.default_rng(3)

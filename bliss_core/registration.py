@@ -516,7 +516,8 @@ class ScanRegistration:
     """One scan registered by a round's model. Arrays in metres; the posed ones in the pipeline frame."""
 
     betas: np.ndarray  # (K,) whitened
-    pose: np.ndarray  # (J*3 + 3,)
+    pose: np.ndarray  # (J*3 + 3,) the registration's pose: LBS(X', pose) overlays the scan
+    fit_pose: np.ndarray  # (J*3 + 3,) g's pose, for X0: the same but for the root translation (f's shift)
     x0: np.ndarray  # (V, 3) canonical PCA fit
     verts: np.ndarray  # (V, 3) canonical registration X' (X0 without a deformation model)
     posed: np.ndarray  # (V, 3) X' posed with `pose`
@@ -583,7 +584,8 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
         verts, posed = result.canonical, result.posed  # posed with X0's joints (see baselines' module doc)
     if posed is None:
         posed = _pose(model.template, verts, pose)
-    return ScanRegistration(betas=np.asarray(fit.betas), pose=pose, x0=np.asarray(fit.x0),
+    return ScanRegistration(betas=np.asarray(fit.betas), pose=pose, fit_pose=np.asarray(fit.pose, np.float64),
+                            x0=np.asarray(fit.x0),
                             verts=np.asarray(verts), posed=posed, fit_chamfer_mm=float(fit.fit_chamfer_mm),
                             converged=bool(fit.converged), message=fit.message, seconds_fit=t1 - t0,
                             seconds_njf=time.perf_counter() - t1)

@@ -354,7 +354,7 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
             t = time.perf_counter()
             score_registration(reg.posed, points, threads=1)
             seconds_score = time.perf_counter() - t
-            peer = register_nricp(model.template, reg.x0, reg.pose, points, NricpConfig(scan_points=peer_points,
+            peer = register_nricp(model.template, reg.x0, reg.fit_pose, points, NricpConfig(scan_points=peer_points,
                                                                                  steps=peer_steps))
         rows.append(dict(scan_id=scan_id, round=last, n_points=len(points),
                          bliss_v2v_cm=v2v_cm(reg.verts, canon), bliss_v2p_cm=v2p_cm(reg.verts, canon, faces),

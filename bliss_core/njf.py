@@ -82,10 +82,10 @@ from bliss_core.errors import BlissError, ConfigError
 
 __all__ = [
     "FACE_FEATURES",
-    "PoseCorrection",
     "NJFCheckpointError",
     "NJFConfig",
     "NJFModel",
+    "PoseCorrection",
     "Sample",
     "face_features",
     "fit_pose_correction",
@@ -467,7 +467,8 @@ class NJFModel(nn.Module):
     def pose_correction(self, pose_features: torch.Tensor) -> torch.Tensor:
         """(B, D) pose features -> (B, V, 3) correction C(pose) of X0, metres (float64)."""
         z = (pose_features.to(self.pose_mean) - self.pose_mean) / self.pose_scale  # constant features: scale inf
-        flat = (z @ self.correction_basis.T) @ self.correction_coefficients.double() + self.correction_bias
+        # the (R, 3V) coefficients are float32: multiply in float32 rather than converting them on every call
+        flat = ((z @ self.correction_basis.T).float() @ self.correction_coefficients).double() + self.correction_bias
         return flat.reshape(len(pose_features), -1, 3)
 
     def forward(self, face_features: torch.Tensor, shape_points: torch.Tensor,

@@ -566,11 +566,12 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
     points = np.asarray(points, dtype=np.float64)
     fit = project_scan(model.fit_model, points)
     t1 = time.perf_counter()
-    verts, pose = fit.x0, np.asarray(fit.pose, dtype=np.float64)
+    fit_pose = np.asarray(fit.pose, dtype=np.float64)
+    verts, pose = fit.x0, fit_pose
     posed = None
     if model.njf is not None:
-        canonical = unpose_scan(model.template, points, fit.x0, fit.pose)
-        sample = njf.prepare_sample(model.system, fit.x0, canonical, pose=fit.pose, config=model.njf.config)
+        canonical = unpose_scan(model.template, points, fit.x0, fit_pose)
+        sample = njf.prepare_sample(model.system, fit.x0, canonical, pose=fit_pose, config=model.njf.config)
         verts = njf.predict(model.njf, model.system, [sample])[0]
         # f's pose correction reshapes X0 and moves its centroid by t; the root translation moves back by t, so
         # the body stays where g placed it (a pure shift of X' with it poses to the same mesh: the joints move
@@ -584,8 +585,7 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
         verts, posed = result.canonical, result.posed  # posed with X0's joints (see baselines' module doc)
     if posed is None:
         posed = _pose(model.template, verts, pose)
-    return ScanRegistration(betas=np.asarray(fit.betas), pose=pose, fit_pose=np.asarray(fit.pose, np.float64),
-                            x0=np.asarray(fit.x0),
+    return ScanRegistration(betas=np.asarray(fit.betas), pose=pose, fit_pose=fit_pose, x0=np.asarray(fit.x0),
                             verts=np.asarray(verts), posed=posed, fit_chamfer_mm=float(fit.fit_chamfer_mm),
                             converged=bool(fit.converged), message=fit.message, seconds_fit=t1 - t0,
                             seconds_njf=time.perf_counter() - t1)

@@ -435,9 +435,10 @@ def test_pose_correction_is_zero_without_evidence():
     rng = np.random.default_rng(1)
     few = njf.fit_pose_correction(rng.standard_normal((2, 4)), rng.standard_normal((2, 5, 3)))
     assert few.ridge_weight is None and few.basis.shape == (0, 4) and not few.bias.any() and few.loo is None
-    # zero-mean noise unrelated to the features: the leave-one-out error never exceeds a zero correction's
+    # zero-mean noise unrelated to the features: no ridge weight beats a zero correction in leave-one-out error
     noise = njf.fit_pose_correction(rng.standard_normal((12, 30)), 0.01 * rng.standard_normal((12, 5, 3)))
-    assert noise.loo_rmse_m <= noise.zero_rmse_m
+    assert noise.ridge_weight is None and noise.loo is None and not noise.bias.any()
+    assert noise.loo_rmse_m == noise.zero_rmse_m
 
 
 def posed_pairs(system: po.PoissonSystem, n: int, n_joints: int = 3):

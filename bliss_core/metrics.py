@@ -1,7 +1,16 @@
 """Evaluation metrics against ground truth (metres in, centimetres out).
 
 - `v2v_cm`: mean vertex-to-vertex distance between a predicted registration and the ground truth, both in
-  template topology (the paper's v2v).
+  template topology, as they stand ("raw": a shift of the whole body counts).
+- `v2v_centred_cm`: the same after centring each on its vertex centroid: the paper's v2v (the public BLiSS
+  evaluation mean-centres prediction and truth). The headline figure of every evaluation.
+- `posed_v2v_cm`: v2v between a posed registration (pipeline frame) and the true posed body as the synthetic
+  truth stores it (the scan file's frame and units), compared in the pipeline frame: every posed comparison
+  goes through it, so none forgets the ingest's change of frame (a floor shift of ~2 cm on synthetic scans).
+- `normal_tangential_cm`: the centred per-vertex error split along the true vertex normals (what a
+  distance-to-surface term can see) and across them (sliding along the surface, which it cannot).
+- `body_regions`: a body-part label per template vertex (head, torso, arms, hands, legs, feet) from the
+  skinning weights, for per-region errors.
 - `v2v_area_weighted_cm`: the same, each vertex weighted by its share of the ground-truth surface (one third
   of the area of each adjacent face), so that densely meshed regions (face, hands) do not dominate.
 - `v2p_cm`: mean distance from each predicted vertex to the ground-truth surface (the paper's v2p); it
@@ -23,13 +32,18 @@ from bliss_core.chamfer import as_points
 from bliss_core.errors import ConfigError
 
 __all__ = [
+    "REGIONS",
+    "body_regions",
+    "normal_tangential_cm",
     "per_vertex_error_cm",
+    "posed_v2v_cm",
     "per_vertex_surface_error_cm",
     "per_vertex_surface_error_cm_naive",
     "v2p_cm",
     "v2p_cm_naive",
     "v2v_area_weighted_cm",
     "v2v_area_weighted_cm_naive",
+    "v2v_centred_cm",
     "v2v_cm",
     "v2v_cm_naive",
     "vertex_areas",
@@ -71,6 +85,62 @@ def v2v_cm(pred, truth) -> float:
     """Mean vertex-to-vertex distance in cm between `pred` (V, 3) and `truth` (V, 3), both in metres and in
     the same vertex order."""
     return float(per_vertex_error_cm(pred, truth).mean())
+
+
+def v2v_centred_cm(pred, truth) -> float:
+    """The paper's v2v: mean vertex-to-vertex distance in cm after centring `pred` (V, 3) and `truth` (V, 3)
+    (metres, same vertex order) on their own vertex centroids, so a shift of the whole body does not count."""
+    p, t = _check_pair(pred, truth)
+    return v2v_cm(p - p.mean(axis=0), t - t.mean(axis=0))
+
+
+def posed_v2v_cm(posed, scan, truth_posed) -> float:
+    """v2v in cm of a posed registration `posed` (V, 3; pipeline frame, metres: what `register_points`
+    returns) against `truth_posed` (V, 3) in the frame and units of the scan's file (as synthetic truth is
+    stored); `scan` is the `scan_io.Scan` the registration came from (its `to_pipeline` maps file to
+    pipeline)."""
+    return v2v_cm(posed, scan.into_pipeline(np.asarray(truth_posed, np.float64)))
+
+
+def normal_tangential_cm(pred, truth, faces) -> tuple[float, float]:
+    """(normal, tangential) mean centred error in cm: each vertex's error e = (pred - its centroid) - (truth -
+    its centroid) split into |e . n| along the true unit vertex normal n and |e - (e . n) n| across it.
+    pred, truth (V, 3) metres; faces (F, 3) of the truth mesh."""
+    p, t = _check_pair(pred, truth)
+    f = _check_faces(faces, t.shape[0])
+    e = (p - p.mean(axis=0)) - (t - t.mean(axis=0))  # (V, 3)
+    tri = t[f]  # (F, 3, 3)
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (F, 3), area-weighted
+    n = np.zeros_like(t)
+    for corner in range(3):
+        np.add.at(n, f[:, corner], face_n)
+    n /= np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
+    along = np.einsum("vi,vi->v", e, n)  # (V,)
+    return (float(np.abs(along).mean() * _M_TO_CM),
+            float(np.linalg.norm(e - along[:, None] * n, axis=1).mean() * _M_TO_CM))
+
+
+REGIONS = ("head", "torso", "arms", "hands", "legs", "feet")
+"""Body-part names of `body_regions`, in label order."""
+
+_REGION_OF_BONE = (  # the first prefix a bone name starts with decides its region
+    (("neck", "head", "eye", "jaw", "tongue"), "head"),
+    (("wrist", "finger", "metacarpal", "thumb"), "hands"),
+    (("shoulder", "upperarm", "lowerarm"), "arms"),
+    (("foot", "toe"), "feet"),
+    (("upperleg", "lowerleg"), "legs"),
+    (("root", "pelvis", "spine", "clavicle", "breast"), "torso"),
+)
+
+
+def body_regions(bone_names, weights) -> np.ndarray:
+    """(V,) index into `REGIONS` of each vertex: the region of the bone with its largest skinning weight.
+    bone_names: J names of the template's skeleton; weights (V, J). Unknown bone names count as torso."""
+    region = []
+    for name in bone_names:
+        region.append(next((REGIONS.index(r) for prefixes, r in _REGION_OF_BONE if name.startswith(prefixes)),
+                           REGIONS.index("torso")))
+    return np.asarray(region)[np.asarray(weights).argmax(axis=1)]
 
 
 def vertex_areas(verts, faces) -> np.ndarray:

@@ -162,3 +162,66 @@ def test_zero_area_truth_is_rejected_for_area_weighting():
     v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
     with pytest.raises(ConfigError, match="zero surface area"):
         v2v_area_weighted_cm(v, v, np.array([[0, 1, 2]]))
+
+
+# ----------------------------------------------------------------------------------------------------
+# The paper's metric (centred), the error's split along and across the surface, the posed frame, regions
+
+
+def test_centred_v2v_ignores_a_shift_of_the_whole_body_and_nothing_else():
+    from bliss_core.metrics import v2v_centred_cm
+
+    v, _ = body_mesh(2)
+    rng = np.random.default_rng(4)
+    pred = v + 0.01 * rng.standard_normal(v.shape)
+    centred = v2v_centred_cm(pred, v)
+    assert v2v_centred_cm(pred + [0.3, -0.2, 0.05], v) == pytest.approx(centred, abs=1e-9)
+    assert centred == pytest.approx(v2v_cm_naive(pred - pred.mean(0), v - v.mean(0)), rel=1e-9)
+    assert v2v_cm(pred + [0.3, -0.2, 0.05], v) > 35  # the raw v2v counts the shift (36.4 cm long)
+
+
+def test_error_along_the_normals_and_across_them():
+    from bliss_core.metrics import normal_tangential_cm
+
+    sphere = trimesh.creation.icosphere(subdivisions=4)  # a smooth ellipsoid: normals of any weighting agree
+    v, f = np.asarray(sphere.vertices) * [0.2, 0.15, 0.9], np.asarray(sphere.faces)
+    mesh = trimesh.Trimesh(v, f, process=False)
+    normals = np.asarray(mesh.vertex_normals)  # trimesh's (angle-weighted) normals: a close, independent twin
+    bump = 0.01 * np.sin(5 * v[:, 2])[:, None]
+    normal, tangential = normal_tangential_cm(v + bump * normals, v, f)
+    assert tangential < 0.05 * normal
+    slide = np.cross(normals, [0.0, 0.0, 1.0])  # across the normals
+    slide *= (0.01 * np.sin(5 * v[:, 2]) / np.linalg.norm(slide, axis=1).clip(1e-9))[:, None]
+    normal, tangential = normal_tangential_cm(v + slide, v, f)
+    assert normal < 0.05 * tangential
+
+
+def test_posed_v2v_compares_in_the_pipeline_frame():
+    """The synthetic truth's posed vertices are in the scan file's frame (here millimetres, y up, shifted);
+    the registration is in the pipeline frame: the exact registration scores 0, whatever the frame."""
+    from pathlib import Path
+
+    from bliss_core.metrics import posed_v2v_cm
+    from bliss_core.scan_io import Scan
+
+    v, _ = body_mesh(2)
+    to_pipeline = np.array([[1e-3, 0, 0, 0.01], [0, 0, -1e-3, 0.02], [0, 1e-3, 0, -0.02], [0, 0, 0, 1.0]])
+    scan = Scan(points=v.astype(np.float32), to_pipeline=to_pipeline, units="mm", up_axis="y", sha256="",
+                path=Path("scan.ply"))
+    truth_file = scan.from_pipeline(v)  # the truth as a synthetic collection stores it
+    assert posed_v2v_cm(v, scan, truth_file) == pytest.approx(0.0, abs=1e-9)
+    assert posed_v2v_cm(v + [0.0, 0.0, 0.01], scan, truth_file) == pytest.approx(1.0, rel=1e-9)
+    assert v2v_cm(v, truth_file) > 10  # comparing across frames, the mistake the helper prevents
+
+
+def test_body_regions_label_every_vertex_by_its_strongest_bone(template):
+    from bliss_core.metrics import REGIONS, body_regions
+
+    regions = body_regions(template.bone_names, template.weights)
+    assert regions.shape == (template.n_verts,)
+    assert set(np.unique(regions)) == set(range(len(REGIONS)))
+    z = template.verts[:, 2]
+    x = np.abs(template.verts[:, 0])
+    assert np.median(z[regions == REGIONS.index("head")]) > np.median(z[regions == REGIONS.index("torso")])
+    assert np.median(z[regions == REGIONS.index("feet")]) < np.median(z[regions == REGIONS.index("legs")])
+    assert np.median(x[regions == REGIONS.index("hands")]) > np.median(x[regions == REGIONS.index("arms")])

@@ -1,0 +1,206 @@
+"""Error decomposition of the per-scan path, stage by stage, against the synthetic ground truth (one thread).
+
+    .venv/bin/python -m benchmarks.bm_decompose [--workspace data/demo] [--scans N] [--no-oracles]
+                                                [--final NAME=VALUE ...] [--json OUT]
+
+Round 1 conditions: the shape space is a PCA (k = 11) of the `registered_pca` manual registrations, f (pose
+correction + network) is trained on the `registered_deform` pairs from g(S) exactly as a round does (cached
+under data/benchmarks/decompose/, keyed by its inputs), and the `eval` scans are registered. Per stage:
+
+- floor: the true canonical body projected orthogonally onto the space (what no fit in the space can beat);
+- g: X0, posed with g's pose; f: X', posed with the registration's pose (what the round wrote before the final
+  fit existed); final(g) / final(f): the final fit (`final_fit`) after g alone / after f;
+- oracles: a pose-only fit given the true canonical shape, and given the floor shape (same optimizer).
+
+Columns (medians over the scans, cm): canonical v2v raw and centred (the paper's v2v), the centred error along the
+true normals and across them (tangential: sliding, invisible to distance-to-surface terms), posed v2v in the
+pipeline frame (the truth's posed vertices brought in with the scan's `to_pipeline`), the share of scans where
+the stage's posed v2v is worse than posed X0's, and the worst posed v2v. Then per body region the centred
+per-vertex error (median over scans of the region's mean), the Spearman rank correlation of each score (Chamfer,
+mm) with the true error (centred v2v of what was scored), and the stages' seconds per scan (medians).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import ast  # noqa: E402
+import hashlib  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from benchmarks.common import PROJECT, machine  # noqa: E402
+from bliss_core import metrics, tables  # noqa: E402
+from bliss_core.final_fit import FinalFitConfig, OffsetSolver, final_fit  # noqa: E402
+from bliss_core.shape_space import fit_shape_space, project, reconstruct  # noqa: E402
+from bliss_core.synth import load_truth  # noqa: E402
+from bliss_core.template import load_template  # noqa: E402
+from bliss_core.template_build import template_path  # noqa: E402
+from bliss_core.workspace import Workspace, load_scan  # noqa: E402
+
+STAGES = ("floor", "g", "f", "final(g)", "final(f)", "pose | true shape", "pose | floor shape")
+
+
+def train_f(ws, template, system, fit_model, cfg, cache_dir: Path):
+    """The round's f from the registered_deform pairs (as tasks retrain_njf), cached by its inputs."""
+    import pandas as pd
+    import torch
+
+    from bliss_core import njf, registration
+
+    scans = pd.read_parquet(ws.table_path("scans"))
+    regs = pd.read_parquet(ws.table_path("registrations"))
+    manual = regs[regs.source == "manual"].set_index("scan_id")
+    ids = sorted(scans[(scans.split == "registered_deform") & (scans.status == "ok")].scan_id)
+    key = hashlib.sha256(json.dumps([fit_model.space.version, cfg.digest(), ids]).encode()).hexdigest()[:16]
+    path = cache_dir / f"njf-{key}.safetensors"
+    if path.is_file():
+        return njf.load_checkpoint(path, system), f"cached {path.name}"
+    samples = []
+    for scan_id in ids:
+        x0, canonical, fit = registration.deform_pair(fit_model, load_scan(ws, scan_id).points)
+        if registration.njf_pair_usable(fit.fit_chamfer_mm, cfg):
+            target = tables.list_to_verts(manual.loc[scan_id, "verts"])
+            samples.append(njf.prepare_sample(system, x0, canonical, target, pose=fit.pose, config=cfg.njf))
+    torch.set_num_threads(1)
+    model, _ = njf.train_njf(system, samples, cfg.njf, progress=False)
+    njf.save_checkpoint(model, model.config, path)
+    return njf.load_checkpoint(path, system), f"trained on {len(samples)} pairs, saved {path.name}"
+
+
+def measure(stage_rows: dict, name: str, canonical, posed, truth, truth_posed, faces, regions):
+    err = metrics.per_vertex_error_cm(canonical - canonical.mean(0), truth - truth.mean(0))
+    normal, tangential = metrics.normal_tangential_cm(canonical, truth, faces)
+    stage_rows[name] = dict(
+        raw=metrics.v2v_cm(canonical, truth), centred=float(err.mean()), normal=normal, tangential=tangential,
+        posed=metrics.v2v_cm(posed, truth_posed) if posed is not None else np.nan,
+        regions=[float(err[regions == r].mean()) for r in range(len(metrics.REGIONS))])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--workspace", default=str(PROJECT / "data" / "demo"))
+    p.add_argument("--scans", type=int, default=30, help="eval scans (the first N by id)")
+    p.add_argument("--no-oracles", action="store_true", help="skip the two pose-only oracle fits")
+    p.add_argument("--final", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a FinalFitConfig setting (a Python literal), e.g. --final laplacian_weight=10")
+    p.add_argument("--final-from", default="g,f", help="inputs of the final fit: g (X0), f (X'), or both")
+    p.add_argument("--final-k", type=int, default=0,
+                   help="components of the space the final fit moves along (default: the round's k)")
+    p.add_argument("--json", type=Path, help="also write the per-scan figures here")
+    args = p.parse_args()
+    import torch
+
+    from bliss_core import poisson, registration
+    from bliss_core.chamfer import ScanIndex, chamfer
+    from bliss_core.fit import FitModel
+    from scipy.stats import spearmanr
+
+    torch.set_num_threads(1)
+    overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.final)}
+    final_cfg = FinalFitConfig(**overrides)
+    template = load_template(template_path(PROJECT / "data"))
+    ws = Workspace.open(args.workspace)
+    scans = tables.read_table(ws.table_path("scans"), tables.SCANS)
+    regs = tables.read_table(ws.table_path("registrations"), tables.REGISTRATIONS)
+    manual = regs[regs.source == "manual"].set_index("scan_id")
+    pca_ids = sorted(scans.scan_id[(scans.split == "registered_pca") & (scans.status == "ok")])
+    cfg = registration.BlissConfig()
+    space = fit_shape_space(tables.stack_verts(manual.loc[pca_ids, "verts"]).astype(np.float64), k=cfg.k)
+    fit_model = FitModel(template, space, cfg.fit)
+    system = poisson.poisson_system(template.verts, template.faces)
+    cache = PROJECT / "data" / "benchmarks" / "decompose"
+    cache.mkdir(parents=True, exist_ok=True)
+    njf_model, how = train_f(ws, template, system, fit_model, cfg, cache)
+    final_model = fit_model
+    if args.final_k:
+        final_model = FitModel(template, fit_shape_space(tables.stack_verts(manual.loc[pca_ids, "verts"])
+                                                         .astype(np.float64), k=args.final_k), cfg.fit)
+    round_model = registration.RoundModel(template, fit_model, system, njf_model, cfg, "bm_decompose")
+    regions = metrics.body_regions(template.bone_names, template.weights)
+    solver = OffsetSolver(template.faces, template.n_verts, final_cfg)
+    print("# machine:", machine(), "; threads: 1")
+    print(f"# {args.workspace}: PCA k = {cfg.k} of {len(pca_ids)} registered_pca registrations; f {how}; "
+          f"final fit {final_cfg}")
+
+    rows = []
+    eval_ids = sorted(scans.scan_id[(scans.split == "eval") & (scans.status == "ok")])[: args.scans]
+    for scan_id in eval_ids:
+        scan, gt = load_scan(ws, scan_id), load_truth(ws.truth_dir / f"{scan_id}.npz")
+        truth = gt["canonical_verts"].astype(np.float64)
+        truth_posed = scan.into_pipeline(gt["posed_verts"].astype(np.float64))
+        index = ScanIndex(scan.points)
+        st, seconds, scores = {}, {}, {}
+        floor = reconstruct(space, project(space, truth))
+        measure(st, "floor", floor, None, truth, truth_posed, template.faces, regions)
+        reg = registration.register_points(round_model, scan.points)
+        seconds["g"], seconds["f"] = reg.seconds_fit, reg.seconds_njf
+        g_posed = registration._pose(template, reg.x0, reg.fit_pose)
+        measure(st, "g", reg.x0, g_posed, truth, truth_posed, template.faces, regions)
+        measure(st, "f", reg.verts, reg.posed, truth, truth_posed, template.faces, regions)
+        t = time.perf_counter()
+        scores["g"] = chamfer(g_posed, index).chamfer_mm
+        scores["f"] = chamfer(reg.posed, index).chamfer_mm
+        seconds["score"] = (time.perf_counter() - t) / 2
+        inputs = {"final(g)": (reg.x0, reg.fit_pose), "final(f)": (reg.verts, reg.pose)}
+        for name, (verts, pose) in inputs.items():
+            if name[6:-1] not in args.final_from.split(","):
+                continue
+            out = final_fit(final_model, verts, pose, scan.points, final_cfg, solver=solver)
+            seconds[name] = out.seconds
+            posed = registration._pose(template, out.verts, out.pose)
+            measure(st, name, out.verts, posed, truth, truth_posed, template.faces, regions)
+            scores[name] = chamfer(posed, index).chamfer_mm
+        if not args.no_oracles:
+            pose_only = FinalFitConfig(alternations=0, pose_iterations=8, fit_betas=False)
+            for name, shape in (("pose | true shape", truth), ("pose | floor shape", floor)):
+                out = final_fit(fit_model, shape, reg.fit_pose, scan.points, pose_only)
+                measure(st, name, shape, registration._pose(template, shape, out.pose), truth, truth_posed,
+                        template.faces, regions)
+        rows.append(dict(scan_id=scan_id, stages=st, seconds=seconds, scores=scores))
+        print(f"  {scan_id}: posed g {st['g']['posed']:.2f} f {st['f']['posed']:.2f} final "
+              f"{st.get('final(f)', st.get('final(g)'))['posed']:.2f}; centred g {st['g']['centred']:.2f} "
+              f"f {st['f']['centred']:.2f} final {st.get('final(f)', st.get('final(g)'))['centred']:.2f} cm",
+              flush=True)
+
+    stages = [s for s in STAGES if s in rows[0]["stages"]]
+    med = lambda stage, key: float(np.median([r["stages"][stage][key] for r in rows]))  # noqa: E731
+    print(f"\n# {len(rows)} eval scans; medians, cm")
+    print(f"{'stage':20s} {'raw':>6s} {'centred':>8s} {'normal':>7s} {'tangent':>8s} {'posed':>6s} "
+          f"{'>posed g':>9s} {'worst posed':>11s}")
+    for s in stages:
+        posed = np.array([r["stages"][s]["posed"] for r in rows])
+        g_posed = np.array([r["stages"]["g"]["posed"] for r in rows])
+        worse = f"{100 * np.mean(posed > g_posed):8.0f}%" if np.isfinite(posed).all() and s != "g" else f"{'':9s}"
+        print(f"{s:20s} {med(s, 'raw'):6.2f} {med(s, 'centred'):8.2f} {med(s, 'normal'):7.2f} "
+              f"{med(s, 'tangential'):8.2f} {med(s, 'posed'):6.2f} {worse} {np.nanmax(posed):11.2f}")
+    print("\n# centred per-vertex error by body region (median over scans of the region's mean), cm")
+    print(f"{'stage':20s} " + " ".join(f"{r:>6s}" for r in metrics.REGIONS))
+    for s in stages:
+        per = np.median([r["stages"][s]["regions"] for r in rows], axis=0)
+        print(f"{s:20s} " + " ".join(f"{v:6.2f}" for v in per))
+    print("\n# Spearman of the score (Chamfer of the posed result to the scan) with the true error (centred v2v)")
+    for s in ("g", "f", "final(g)", "final(f)"):
+        if s not in rows[0]["scores"]:
+            continue
+        rho = spearmanr([r["scores"][s] for r in rows], [r["stages"][s]["centred"] for r in rows]).statistic
+        rho_p = spearmanr([r["scores"][s] for r in rows], [r["stages"][s]["posed"] for r in rows]).statistic
+        print(f"  {s:10s} vs centred v2v {rho:+.2f}, vs posed v2v {rho_p:+.2f}; median score "
+              f"{np.median([r['scores'][s] for r in rows]):.2f} mm")
+    print("\n# seconds per scan (median, one thread)")
+    for k in rows[0]["seconds"]:
+        print(f"  {k:10s} {np.median([r['seconds'][k] for r in rows]):.3f}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

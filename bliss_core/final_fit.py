@@ -1,0 +1,238 @@
+"""Final fit of a registration to its scan: pose, shape coefficients and per-vertex canonical offsets.
+
+The registration X' (V, 3, canonical) and its pose theta come from g and f; neither was fitted to the scan
+after f changed the shape. This stage refines them, in the SMPL+D / coregistration tradition:
+
+    X = X' + B beta + D,        posed = LBS(X, theta)
+
+with B beta the whitened shape components of the round's space (more shape freedom while the pose is fitted)
+and D (V, 3) free per-vertex offsets in the canonical pose. The energy is g's (`fit` module doc): robust
+two-way point-to-plane terms against the scan (model vertices farther than the trust radius from the scan,
+holes, carry no penalty; scan points far from the model are down-weighted by Geman-McClure), g's pose and
+shape priors (at their fine-stage strength), plus
+
+    E_D = (w_lap sum_v |(L D)_v|^2 + w_off sum_v |D_v|^2) / (V s^2)
+
+with L the uniform graph Laplacian of the template (smooth offsets: a region moves as a whole, so the evidence
+of its surface carries along it) and s the residual scale of g. The fit alternates:
+  1. a few Levenberg-Marquardt iterations over pose and beta with D fixed (`fit._iterate`);
+  2. one sparse linear least-squares solve for D with the pose fixed: with the bones' posed rotations R_g and
+     skinning weights w, a canonical offset moves a posed vertex by B_v D_v, B_v = sum_g w_g(v) R_g, so each
+     point-to-plane residual n . (p_v - s) is linear in D_v, with row a = B_v^T n.
+It ends with a pose step, so the pose that is returned is fitted to the shape that is returned.
+
+Dimension letters: V vertices, P scan points, G optimized bone groups, K components.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
+
+from bliss_core import fit, poisson
+from bliss_core.errors import ConfigError
+from bliss_core.shape_space import ShapeSpace
+
+__all__ = ["FinalFitConfig", "FinalFitResult", "OffsetSolver", "final_fit", "uniform_laplacian"]
+
+
+@dataclass(frozen=True)
+class FinalFitConfig:
+    """Settings of the final fit. Lengths in metres."""
+
+    alternations: int = 3
+    """Offset solves, each after a pose step (a last pose step follows the last solve)."""
+    pose_iterations: int = 3
+    """Levenberg-Marquardt iterations of each pose step."""
+    offset_iterations: int = 5
+    """Offset solves of each offset step (correspondences recomputed before each)."""
+    solves_per_match: int = 1
+    """Offset solves per correspondence search (the solves are cheap, the nearest-neighbour searches are not)."""
+    relaxation: float = 1.0
+    """Step of each offset solve towards its solution, (0, 2): above 1 (over-relaxation) speeds up the slow
+    build-up of smooth offsets (stretches) over the solves."""
+    sliding_memory: float = 1.0
+    """Share of a vertex's offset across its normal (sliding) that each offset solve keeps as its target, [0, 1]:
+    1 lets sliding build up over the solves as the smoothness drags vertices along with their neighbours (a
+    stretch), 0 anchors it at the start of the step (only the normal component is data-driven)."""
+    fit_betas: bool = True
+    """Let the space's shape coefficients move with the pose (else the pose steps fit only the pose)."""
+    laplacian_weight: float = 1000.0
+    """w_lap: smoothness of the offsets (larger: offsets vary more slowly over the surface)."""
+    offset_weight: float = 0.01
+    """w_off: size of the offsets (larger: closer to X' + B beta)."""
+    radius: float = 0.02
+    """Trust radius of the model -> scan terms: vertices farther than this from the scan carry no penalty."""
+    points: int = 10000
+    """Scan points of the scan -> model terms (a deterministic subset; the model -> scan terms use all)."""
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("alternations", "pose_iterations", "offset_iterations", "solves_per_match", "points"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ConfigError(f"final fit config: {name} must be a non-negative integer, got "
+                                  f"{getattr(self, name)!r}")
+        if not 0 < self.relaxation < 2:
+            raise ConfigError(f"final fit config: relaxation must be in (0, 2), got {self.relaxation!r}")
+        if not 0 <= self.sliding_memory <= 1:
+            raise ConfigError(f"final fit config: sliding_memory must be in [0, 1], got {self.sliding_memory!r}")
+        for name in ("laplacian_weight", "offset_weight", "radius"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"final fit config: {name} must be > 0, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class FinalFitResult:
+    """The refined registration. Arrays in metres; `pose` is the template's pose vector (J*3 + 3)."""
+
+    verts: np.ndarray  # (V, 3) canonical X = X' + B beta + D
+    pose: np.ndarray  # (J*3 + 3,)
+    posed: np.ndarray  # (V, 3) X posed with `pose` (the optimized bones; others keep zero rotation)
+    offsets: np.ndarray  # (V, 3) D
+    betas: np.ndarray  # (K,) whitened, relative to X'
+    seconds: float
+
+
+def uniform_laplacian(faces: np.ndarray, n_verts: int) -> sp.csr_matrix:
+    """(V, V) uniform graph Laplacian L = I - D^-1 A of a triangle mesh: (L x)_v = x_v - mean of its neighbours."""
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    adj = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_verts, n_verts)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(np.float64)
+    degree = np.asarray(adj.sum(axis=1)).ravel().clip(1)
+    return (sp.identity(n_verts, format="csr") - sp.diags(1.0 / degree) @ adj).tocsr()
+
+
+def _at_shape(model: fit.FitModel, verts: np.ndarray, shape_free: bool) -> fit.FitModel:
+    """A shallow copy of a fit model whose mean shape is `verts` (V, 3); its betas move along the same
+    components (zero basis when not `shape_free`)."""
+    m = copy.copy(model)
+    s = model.space
+    m.space = ShapeSpace(verts, s.components, s.stddev, s.explained_variance_ratio, s.n_train)
+    m.joint_mean = np.asarray(model.template.joint_regressor[model.bones] @ verts)
+    if not shape_free:
+        m.basis = np.zeros_like(model.basis)
+        m.joint_basis = np.zeros_like(model.joint_basis)
+    return m
+
+
+def _state_of(model: fit.FitModel, pose: np.ndarray, betas: np.ndarray) -> fit._State:
+    aa = np.asarray(pose, np.float64)[:-3].reshape(-1, 3)[model.bones]
+    return fit._State(Rotation.from_rotvec(aa).as_matrix(), np.array(pose[-3:], np.float64), betas.copy())
+
+
+def _pose_of(model: fit.FitModel, state: fit._State) -> np.ndarray:
+    pose = np.zeros(model.template.n_joints * 3 + 3)
+    pose[:-3].reshape(-1, 3)[model.bones] = Rotation.from_matrix(state.rot).as_rotvec()
+    pose[-3:] = state.transl
+    return pose
+
+
+class OffsetSolver:
+    """The factorized normal equations of the offset step for one template and setting (module doc, step 2):
+    (I + R) D = Delta, R = w_lap L^T L + w_off I. Build it once per template and reuse it for every scan."""
+
+    def __init__(self, faces: np.ndarray, n_verts: int, config: FinalFitConfig):
+        lap = uniform_laplacian(np.asarray(faces), n_verts)
+        regularizer = config.laplacian_weight * (lap.T @ lap) + config.offset_weight * sp.identity(n_verts)
+        self.key = self.key_of(faces, n_verts, config)
+        self._factor = poisson.factorize((sp.identity(n_verts) + regularizer).tocsr())
+
+    @staticmethod
+    def key_of(faces: np.ndarray, n_verts: int, config: FinalFitConfig) -> tuple:
+        """What the factorization depends on."""
+        return (n_verts, hashlib.sha256(np.ascontiguousarray(faces).tobytes()).hexdigest(),
+                config.laplacian_weight, config.offset_weight)
+
+    def solve(self, delta: np.ndarray) -> np.ndarray:
+        """D (V, 3) for the per-vertex targets Delta (V, 3)."""
+        return self._factor.solve(delta)
+
+
+def _offset_targets(posed: np.ndarray, normals: np.ndarray, blended: np.ndarray, match: "fit._Match",
+                    scan: np.ndarray, offsets: np.ndarray, cfg: FinalFitConfig,
+                    fit_cfg: fit.FitConfig) -> np.ndarray:
+    """Delta (V, 3): per-vertex offsets that put each vertex on the scan's tangent plane (module doc, step 2).
+
+    posed, normals (V, 3): the posed registration and its vertex normals; blended (V, 3, 3): B_v; match: its
+    nearest neighbours both ways with the scan; scan (P, 3): the scan points of the scan -> model terms.
+    A canonical offset d moves its posed vertex along the normal by a . d, a = B_v^T n. Each model -> scan
+    match (vertex within the trust radius) and each scan -> model match (robust weight) asks for the signed
+    move delta = -n . (p - s) onto the plane through the scan point s; a vertex's target keeps the part of its
+    offset along a, moved by the weighted mean of its deltas (scaled down when its only evidence is down-weighted
+    scan points), and drops the part across a: the data say nothing about sliding along the surface, so a
+    vertex slides only as far as the smoothness of the offsets makes it follow its neighbours.
+    """
+    n_verts = len(posed)
+    near = np.flatnonzero(match.model_dist < cfg.radius)
+    nn = match.scan_nn
+    vert = np.concatenate([near, nn])
+    w = np.concatenate([np.full(len(near), 1.0 / max(len(near), 1)),
+                        fit._geman_mcclure_weights(match.scan_dist, fit_cfg.robust_scale * cfg.radius) / len(scan)])
+    target = np.concatenate([match.model_target[near], scan])
+    delta = -np.einsum("ni,ni->n", normals[vert], posed[vert] - target)  # (R,) signed distance to the plane
+    weight = np.bincount(vert, w, n_verts)  # (V,)
+    mean_delta = np.bincount(vert, w * delta, n_verts) / weight.clip(1e-300)
+    confidence = np.minimum(1.0, weight * max(len(near), 1))  # 1: at least one full-weight match
+    a = np.einsum("vji,vj->vi", blended, normals)  # (V, 3) B_v^T n_v
+    a2 = np.einsum("vi,vi->v", a, a)
+    along = np.einsum("vi,vi->v", a, offsets)  # a . D
+    across = offsets - a * (along / a2)[:, None]
+    return a * ((along + confidence * mean_delta) / a2)[:, None] + cfg.sliding_memory * across
+
+
+def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig | None = None,
+              solver: OffsetSolver | None = None) -> FinalFitResult:
+    """Refine a registration (canonical `verts` (V, 3), `pose` (J*3 + 3,)) to scan `points` (P, 3), all in the
+    pipeline frame (metres, z up). `model` is the round's fit model (template, shape space, g's settings);
+    `solver` (`OffsetSolver` of the template and config) may be passed to reuse its factorization.
+    Deterministic."""
+    from pykdtree.kdtree import KDTree
+
+    t0 = time.perf_counter()
+    cfg = config or FinalFitConfig()
+    fit_cfg = model.config
+    fine_cfg = dataclasses.replace(fit_cfg, **{k: getattr(fit_cfg, k) * fit_cfg.fine_prior_scale for k in
+                                               ("pose_prior_weight", "upright_prior_weight", "shape_prior_weight")})
+    scan = fit._check_scan(points)
+    base = np.asarray(verts, np.float64)
+    if solver is None or solver.key != OffsetSolver.key_of(model.faces, len(base), cfg):
+        solver = OffsetSolver(model.faces, len(base), cfg)
+    rng = np.random.default_rng(cfg.seed)
+    subset = scan[rng.choice(len(scan), min(cfg.points, len(scan)), replace=False)]
+    stage = fit._Stage(subset, scan, KDTree(scan))
+    offsets = np.zeros_like(base)
+    m = _at_shape(model, base, cfg.fit_betas)
+    state = _state_of(model, pose, np.zeros(model.space.n_components))
+    for step in range(cfg.alternations + 1):
+        if cfg.pose_iterations:
+            state, _, _, _ = fit._iterate(m, state, stage, [cfg.radius] * cfg.pose_iterations, fine_cfg)
+        if step == cfg.alternations:
+            break
+        # offsets at the current pose, the betas folded into the shape they act on; the bones' transforms stay
+        # as they are (joints included), so a canonical offset D_v moves its posed vertex by exactly B_v D_v
+        shaped = base + m.basis @ state.betas
+        posed = fit._evaluate(_at_shape(model, shaped + offsets, False), state)
+        blended = np.einsum("vg,gij->vij", m.weights, posed.glob_r)  # (V, 3, 3) B_v
+        fixed = posed.verts - np.einsum("vij,vj->vi", blended, shaped + offsets)  # (V, 3) the rest of LBS
+        for _ in range(cfg.offset_iterations):
+            verts_posed = np.einsum("vij,vj->vi", blended, shaped + offsets) + fixed
+            normals = fit.vertex_normals(verts_posed, model.faces, model.vertex_faces)
+            match = fit._match(fit._Posed(verts_posed, None, None, None, None, None, normals), stage)
+            for solve in range(cfg.solves_per_match):
+                if solve:  # the same correspondences, the vertices where the last solve put them
+                    verts_posed = np.einsum("vij,vj->vi", blended, shaped + offsets) + fixed
+                solved = solver.solve(_offset_targets(verts_posed, normals, blended, match, subset, offsets,
+                                                      cfg, fine_cfg))
+                offsets = offsets + cfg.relaxation * (solved - offsets)
+        m = _at_shape(model, base + offsets, cfg.fit_betas)
+    final = base + offsets + m.basis @ state.betas
+    posed = fit._evaluate(_at_shape(model, final, False), state).verts
+    return FinalFitResult(verts=final, pose=_pose_of(model, state), posed=posed, offsets=offsets,
+                          betas=state.betas.copy(), seconds=time.perf_counter() - t0)

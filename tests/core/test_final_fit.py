@@ -1,0 +1,134 @@
+"""Final fit of a registration to its scan: it recovers detail the shape space lacks, keeps a registration
+that already overlays the scan, leaves unseen regions where they were, and its offset solve matches a dense
+solve of the same equations."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from bliss_core import skinning
+from bliss_core.errors import ConfigError
+from bliss_core.final_fit import FinalFitConfig, OffsetSolver, final_fit, uniform_laplacian
+from bliss_core.fit import FIT_BONES, FitModel, vertex_normals
+from bliss_core.metrics import v2v_centred_cm, v2v_cm
+from bliss_core.scanner import ScannerConfig, scan_mesh
+from bliss_core.shape_space import fit_shape_space, reconstruct
+from bliss_core.synth import sample_pose
+
+SCANNER = ScannerConfig(target_points=30_000, noise_mm=(1.0, 1.0), outlier_uniform_fraction=0.0,
+                        outlier_cluster_fraction=0.0, patch_rate=0.0)
+
+
+@pytest.fixture(scope="module")
+def space(template, anny_bodies):
+    shapes = anny_bodies.sample_shapes(30, seed=77)
+    canon = anny_bodies.canonical(shapes)["verts"]
+    return fit_shape_space(np.stack([template.from_anny @ v for v in canon]), k=11)
+
+
+@pytest.fixture(scope="module")
+def model(template, space):
+    return FitModel(template, space)
+
+
+def posed_body(template, canonical, seed):
+    """(posed vertices, pose) of a canonical body in a perturbed A-pose the fit can represent, on the floor."""
+    rng = np.random.default_rng(seed)
+    pose = sample_pose(list(template.bone_names), rng)
+    pose[:-3].reshape(-1, 3)[[b not in FIT_BONES for b in template.bone_names]] = 0.0
+    posed = skinning.pose_verts(canonical, pose, template.weights, template.joint_regressor, template.parents)
+    shift = np.array([0.01, -0.02, -posed[:, 2].min()])
+    pose[-3:] += shift  # the root translation moves every posed vertex
+    return posed + shift, pose
+
+
+def bulge(template, verts, centre_bone: str, amplitude: float, width: float) -> np.ndarray:
+    """Smooth outward offsets (V, 3) along the vertex normals around a bone's joint: detail outside the space."""
+    joint = template.joints(verts)[template.bone_index(centre_bone)]
+    d = np.linalg.norm(verts - joint, axis=1)
+    return amplitude * np.exp(-(d / width) ** 2)[:, None] * vertex_normals(verts, template.faces)
+
+
+def scan_of(template, posed, seed):
+    return scan_mesh(posed, template.faces, SCANNER, np.random.default_rng(seed)).points
+
+
+def test_recovers_a_bulge_outside_the_space(template, space, model):
+    """Started from the body without its bulge, in the true pose (whose root joint, regressed from the
+    vertices, the bulge moves: the posed start is off by millimetres everywhere), the fit puts the posed
+    registration on the scan and grows most of the bulge."""
+    start = reconstruct(space, np.random.default_rng(3).normal(0, 0.7, space.n_components))
+    detail = bulge(template, start, "spine03", 0.025, 0.12)  # a belly the space cannot express
+    truth = start + detail
+    posed, pose = posed_body(template, truth, 3)
+    start_posed = skinning.pose_verts(start, pose, template.weights, template.joint_regressor, template.parents)
+    result = final_fit(model, start, pose, scan_of(template, posed, 3))
+    region = np.linalg.norm(detail, axis=1) > 0.005
+    before, after = (v2v_cm(v[region] - v.mean(0), truth[region] - truth.mean(0)) for v in (start, result.verts))
+    print(f"bulge region, centred: {before:.3f} -> {after:.3f} cm; posed v2v {v2v_cm(start_posed, posed):.3f} -> "
+          f"{v2v_cm(result.posed, posed):.3f} cm, {result.seconds:.2f} s")
+    assert after < 0.6 * before
+    assert v2v_cm(result.posed, posed) < 0.6 * v2v_cm(start_posed, posed)
+    assert np.allclose(result.verts, start + result.offsets + model.basis @ result.betas)
+
+
+def test_keeps_a_registration_that_overlays_its_scan(template, space, model):
+    shape = reconstruct(space, np.random.default_rng(5).normal(0, 0.7, space.n_components))
+    posed, pose = posed_body(template, shape, 5)
+    result = final_fit(model, shape, pose, scan_of(template, posed, 5))
+    # a shift of the canonical body is cancelled by the root translation (a gauge the scan cannot fix): centred.
+    # The bound is the pose optimizer's own: g's pose steps alone, from the true shape and pose, end 0.3 cm off
+    # (nearest-neighbour correspondences on a noisy, partial scan); measured 0.27 cm centred, 0.31 cm posed.
+    drift = v2v_centred_cm(result.verts, shape)
+    print(f"canonical drift {drift:.3f} cm centred, posed {v2v_cm(result.posed, posed):.3f} cm")
+    assert drift < 0.35
+    assert v2v_cm(result.posed, posed) < 0.35
+
+
+def test_leaves_an_unseen_region_near_where_it_was(template, space, model):
+    """A hole (the scan points of the head removed) carries no penalty: the head follows the neck smoothly
+    but is not pulled onto the shoulders."""
+    start = reconstruct(space, np.zeros(space.n_components))
+    truth = start + bulge(template, start, "spine03", 0.02, 0.12)
+    posed, pose = posed_body(template, truth, 4)
+    points = scan_of(template, posed, 4)
+    head_height = posed[:, 2].max() - 0.22
+    result = final_fit(model, start, pose, points[points[:, 2] < head_height])
+    head = posed[:, 2] > head_height + 0.03
+    start_posed = skinning.pose_verts(start, pose, template.weights, template.joint_regressor, template.parents)
+    before = np.linalg.norm(start_posed[head] - posed[head], axis=1)
+    after = np.linalg.norm(result.posed[head] - posed[head], axis=1)
+    print(f"unseen head, distance to the truth: median {100 * np.median(before):.2f} -> {100 * np.median(after):.2f} "
+          f"cm, max {100 * before.max():.2f} -> {100 * after.max():.2f} cm")
+    assert np.median(after) < np.median(before) + 0.002 and after.max() < 0.02
+
+
+def test_offset_solver_matches_a_dense_solve():
+    """The factorized solve of (I + w_lap L^T L + w_off I) D = Delta against numpy's dense solve, on a small
+    mesh (an octahedron), with the uniform Laplacian checked against its definition."""
+    verts = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+    faces = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    lap = uniform_laplacian(faces, 6).toarray()
+    # every vertex of an octahedron has the 4 vertices other than itself and its opposite as neighbours
+    assert np.allclose(lap.sum(axis=1), 0) and np.allclose(np.diag(lap), 1)
+    assert np.allclose(lap @ verts, verts)  # the mean of a vertex's neighbours is the origin
+    cfg = FinalFitConfig(laplacian_weight=3.0, offset_weight=0.5)
+    delta = np.random.default_rng(0).normal(size=(6, 3))
+    dense = np.eye(6) * 1.5 + 3.0 * lap.T @ lap
+    assert np.allclose(OffsetSolver(faces, 6, cfg).solve(delta), np.linalg.solve(dense, delta))
+    assert sp.issparse(uniform_laplacian(faces, 6))
+
+
+def test_deterministic(template, space, model):
+    shape = reconstruct(space, np.zeros(space.n_components))
+    posed, pose = posed_body(template, shape + bulge(template, shape, "head", 0.01, 0.08), 6)
+    points = scan_of(template, posed, 6)
+    a, b = final_fit(model, shape, pose, points), final_fit(model, shape, pose, points)
+    assert np.array_equal(a.verts, b.verts) and np.array_equal(a.pose, b.pose)
+
+
+@pytest.mark.parametrize("change", [dict(alternations=-1), dict(pose_iterations=1.5), dict(laplacian_weight=0),
+                                    dict(radius=-0.01), dict(offset_weight=float("nan"))])
+def test_bad_settings_are_refused(change):
+    with pytest.raises(ConfigError):
+        FinalFitConfig(**change)

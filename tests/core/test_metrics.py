@@ -183,10 +183,9 @@ def test_centred_v2v_ignores_a_shift_of_the_whole_body_and_nothing_else():
 def test_error_along_the_normals_and_across_them():
     from bliss_core.metrics import normal_tangential_cm
 
-    sphere = trimesh.creation.icosphere(subdivisions=4)  # a smooth ellipsoid: normals of any weighting agree
-    v, f = np.asarray(sphere.vertices) * [0.2, 0.15, 0.9], np.asarray(sphere.faces)
-    mesh = trimesh.Trimesh(v, f, process=False)
-    normals = np.asarray(mesh.vertex_normals)  # trimesh's (angle-weighted) normals: a close, independent twin
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    v, f = 0.3 * np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    normals = v / np.linalg.norm(v, axis=1, keepdims=True)  # a sphere's exact normals
     bump = 0.01 * np.sin(5 * v[:, 2])[:, None]
     normal, tangential = normal_tangential_cm(v + bump * normals, v, f)
     assert tangential < 0.05 * normal

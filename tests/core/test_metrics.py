@@ -186,7 +186,7 @@ def test_error_along_the_normals_and_across_them():
     sphere = trimesh.creation.icosphere(subdivisions=4)
     v, f = 0.3 * np.asarray(sphere.vertices), np.asarray(sphere.faces)
     normals = v / np.linalg.norm(v, axis=1, keepdims=True)  # a sphere's exact normals
-    bump = 0.01 * np.sin(5 * v[:, 2])[:, None]
+    bump = 0.01 * np.cos(5 * v[:, 2])[:, None]  # symmetric: centring moves nothing
     normal, tangential = normal_tangential_cm(v + bump * normals, v, f)
     assert tangential < 0.05 * normal
     slide = np.cross(normals, [0.0, 0.0, 1.0])  # across the normals

@@ -159,6 +159,7 @@ def main() -> None:
             posed = registration._pose(template, out.verts, out.pose)
             measure(st, name, out.verts, posed, truth, truth_posed, template.faces, regions)
             scores[name] = chamfer(posed, index).chamfer_mm
+            scores[f"{name} offsets"] = 1000 * float(np.sqrt((out.offsets ** 2).sum(axis=1).mean()))
         if not args.no_oracles:
             pose_only = FinalFitConfig(alternations=0, pose_iterations=8, fit_betas=False)
             for name, shape in (("pose | true shape", truth), ("pose | floor shape", floor)):
@@ -195,6 +196,14 @@ def main() -> None:
         rho_p = spearmanr([r["scores"][s] for r in rows], [r["stages"][s]["posed"] for r in rows]).statistic
         print(f"  {s:10s} vs centred v2v {rho:+.2f}, vs posed v2v {rho_p:+.2f}; median score "
               f"{np.median([r['scores'][s] for r in rows]):.2f} mm")
+    print("# other scores of the final registration: Spearman with its true error (centred v2v)")
+    for s in ("final(g)", "final(f)"):
+        if s not in rows[0]["scores"]:
+            continue
+        truth_err = [r["stages"][s]["centred"] for r in rows]
+        for label, key in (("g's fit Chamfer (mm)", "g"), ("RMS of the offsets D (mm)", f"{s} offsets")):
+            rho = spearmanr([r["scores"][key] for r in rows], truth_err).statistic
+            print(f"  {s:10s} {label:28s} {rho:+.2f}")
     print("\n# seconds per scan (median, one thread)")
     for k in rows[0]["seconds"]:
         print(f"  {k:10s} {np.median([r['seconds'][k] for r in rows]):.3f}")

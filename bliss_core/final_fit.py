@@ -5,21 +5,26 @@ after f changed the shape. This stage refines them, in the SMPL+D / coregistrati
 
     X = X' + B beta + D,        posed = LBS(X, theta)
 
-with B beta the whitened shape components of the round's space (more shape freedom while the pose is fitted)
-and D (V, 3) free per-vertex offsets in the canonical pose. The energy is g's (`fit` module doc): robust
-two-way point-to-plane terms against the scan (model vertices farther than the trust radius from the scan,
-holes, carry no penalty; scan points far from the model are down-weighted by Geman-McClure), g's pose and
-shape priors (at their fine-stage strength), plus
+with B beta the whitened shape components of the round's space (shape freedom while the pose is fitted) and
+D (V, 3) free per-vertex offsets in the canonical pose. It alternates:
 
-    E_D = (w_lap sum_v |(L D)_v|^2 + w_off sum_v |D_v|^2) / (V s^2)
+1. pose step: a few Levenberg-Marquardt iterations of g's energy (`fit` module doc: robust two-way
+   point-to-plane terms, holes carry no penalty, outliers down-weighted; g's priors at their fine-stage
+   strength) over theta and beta, D fixed (`fit._iterate`);
+2. offset step, theta fixed and the bones' transforms frozen (so a canonical offset D_v moves its posed vertex
+   by exactly B_v D_v, B_v = sum_g w_g(v) R_g): repeated solves of
 
-with L the uniform graph Laplacian of the template (smooth offsets: a region moves as a whole, so the evidence
-of its surface carries along it) and s the residual scale of g. The fit alternates:
-  1. a few Levenberg-Marquardt iterations over pose and beta with D fixed (`fit._iterate`);
-  2. one sparse linear least-squares solve for D with the pose fixed: with the bones' posed rotations R_g and
-     skinning weights w, a canonical offset moves a posed vertex by B_v D_v, B_v = sum_g w_g(v) R_g, so each
-     point-to-plane residual n . (p_v - s) is linear in D_v, with row a = B_v^T n.
-It ends with a pose step, so the pose that is returned is fitted to the shape that is returned.
+       (I + R) D_new = Delta,     R = w_lap L^T L + w_off I,
+
+   L the template's uniform graph Laplacian. Delta (`_offset_targets`) moves each vertex's offset along its
+   normal by the weighted mean point-to-plane distance of its matches (both directions, the same weights as
+   g) and keeps the rest; so each solve pulls the surface onto the scan while smoothing the offsets, and
+   repeated solves let smooth offsets (a stretch, a bulge) build up across the surface from where the scan
+   sees them. The matrix depends only on the template and the weights: one factorization (`OffsetSolver`)
+   serves every scan and solve. Correspondences are recomputed every `solves_per_match` solves;
+   over-relaxation speeds up the build-up.
+
+A last pose step fits the pose to the shape that is returned.
 
 Dimension letters: V vertices, P scan points, G optimized bone groups, K components.
 """
@@ -49,13 +54,13 @@ class FinalFitConfig:
 
     alternations: int = 3
     """Offset solves, each after a pose step (a last pose step follows the last solve)."""
-    pose_iterations: int = 3
+    pose_iterations: int = 2
     """Levenberg-Marquardt iterations of each pose step."""
-    offset_iterations: int = 5
+    offset_iterations: int = 4
     """Offset solves of each offset step (correspondences recomputed before each)."""
-    solves_per_match: int = 1
+    solves_per_match: int = 4
     """Offset solves per correspondence search (the solves are cheap, the nearest-neighbour searches are not)."""
-    relaxation: float = 1.0
+    relaxation: float = 1.6
     """Step of each offset solve towards its solution, (0, 2): above 1 (over-relaxation) speeds up the slow
     build-up of smooth offsets (stretches) over the solves."""
     sliding_memory: float = 1.0
@@ -64,7 +69,7 @@ class FinalFitConfig:
     stretch), 0 anchors it at the start of the step (only the normal component is data-driven)."""
     fit_betas: bool = True
     """Let the space's shape coefficients move with the pose (else the pose steps fit only the pose)."""
-    laplacian_weight: float = 1000.0
+    laplacian_weight: float = 300.0
     """w_lap: smoothness of the offsets (larger: offsets vary more slowly over the surface)."""
     offset_weight: float = 0.01
     """w_off: size of the offsets (larger: closer to X' + B beta)."""

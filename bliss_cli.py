@@ -16,8 +16,10 @@ PROJECT_ROOT = Path(__file__).resolve().parent
 
 
 def data_root() -> Path:
-    """Where templates and caches live: $BLISS_DATA_DIR, or the project's data/ folder."""
-    return Path(os.environ.get("BLISS_DATA_DIR", PROJECT_ROOT / "data"))
+    """Where templates and caches live (`bliss_core.config.data_root`: $BLISS_DATA_DIR, or data/)."""
+    from bliss_core.config import data_root as root
+
+    return root()
 
 
 def _setup_caches() -> None:
@@ -128,7 +130,7 @@ def _prefect_env() -> None:
 def _load_config(args):
     """BlissConfig from --config (JSON or YAML) and the flags that override it; ConfigError when invalid."""
     from bliss_core.errors import ConfigError
-    from bliss_core.registration import BlissConfig
+    from bliss_core.config import BlissConfig
 
     data = {}
     if getattr(args, "config", None):
@@ -150,8 +152,10 @@ def _load_config(args):
             raise ConfigError(f"config file {path} must hold a mapping of settings")
     flags = dict(k=args.k, max_workers=args.workers, threshold_ceiling_mm=args.ceiling_mm, rounds=args.rounds)
     data.update({k: v for k, v in flags.items() if v is not None})
+    if getattr(args, "deformer", None):
+        data["deformer"] = args.deformer
     if args.pca_only:
-        data["use_njf"] = False
+        data["deformer"] = "none"
     if args.njf_epochs is not None:
         data["njf"] = dict(data.get("njf") or {}, epochs=args.njf_epochs)
     if args.dask is not None:
@@ -186,7 +190,7 @@ def _print_rounds(ws) -> None:
     if rows.empty:
         print("no round yet (run `bliss bootstrap WORKSPACE`)")
         return
-    cols = ["round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_pca_cm", "v2v_njf_cm", "seconds_total"]
+    cols = ["round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_pca_cm", "v2v_deformer_cm", "seconds_total"]
     print(rows[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}"))
 
 
@@ -214,7 +218,8 @@ def cmd_evaluate(args) -> int:
     s = evaluate(str(ws.root), round=args.round)
     report = ws.reports_dir / f"evaluation-round-{s['round']:03d}.md"
     print(f"round {s['round']} on {s['n_scans']} held-out scans: v2v {s['mean_v2v_pca_cm']:.3f} cm PCA only, "
-          f"{s['mean_v2v_njf_cm']:.3f} cm PCA + NJF; v2p {s['mean_v2p_pca_cm']:.3f} / {s['mean_v2p_njf_cm']:.3f} cm "
+          f"{s['mean_v2v_deformer_cm']:.3f} cm PCA + deformer; v2p {s['mean_v2p_pca_cm']:.3f} / "
+          f"{s['mean_v2p_deformer_cm']:.3f} cm "
           f"(report: {report})")
     return 0
 
@@ -242,7 +247,7 @@ def cmd_demo(args) -> int:
 
 def cmd_status(args) -> int:
     from bliss_core import tables
-    from bliss_core.registration import plan_round
+    from bliss_core.plan import plan_round
     from bliss_core.workspace import Workspace
 
     ws = Workspace.open(args.workspace)
@@ -384,15 +389,41 @@ def cmd_benchmark(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="bliss",
-        description="BLiSS: register raw 3D body scans to a template and grow a body shape space from a few "
-                    "manual registrations. Data (templates, caches) lives in $BLISS_DATA_DIR (default: the "
-                    "project's data/ folder); each scan collection lives in a workspace folder.")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+# ---------------------------------------------------------------- the parser: one function per command
 
-    t = sub.add_parser("template", help="build or export the body template (anny-7k)")
+_DESCRIPTION = ("BLiSS: register raw 3D body scans to a template and grow a body shape space from a few manual "
+                "registrations. Data (templates, caches) lives in $BLISS_DATA_DIR (default: the project's data/ "
+                "folder); each scan collection lives in a workspace folder.")
+SCAN_TYPES = "PLY, OBJ, STL, OFF, XYZ, PTS, NPZ"
+
+
+def _config_flags(q) -> None:
+    """The flags of the commands that run rounds: a settings file and the settings most often changed."""
+    q.add_argument("--config", help="settings file (JSON or YAML) of a BlissConfig: k, fit, njf, deformer, "
+                                    "threshold_ceiling_mm, max_workers, ...; flags below override it")
+    q.add_argument("--k", type=int, help="PCA components (default 11)")
+    q.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
+    q.add_argument("--ceiling-mm", type=float, help="absolute cap of the acceptance threshold, mm (default 20)")
+    q.add_argument("--njf-epochs", type=int, help="training epochs of the deformation model per round")
+    q.add_argument("--deformer", choices=["none", "njf", "displacement", "edge"],
+                   help="deformation model f: none (PCA only), njf (default), or a non-rigid baseline")
+    q.add_argument("--pca-only", action="store_true", help="no deformation model (X' = X0): --deformer none")
+    q.add_argument("--dask", nargs="?", const="", metavar="ADDRESS",
+                   help="run the per-scan tasks on Dask: a LocalCluster, or the scheduler at ADDRESS")
+    q.add_argument("--template", help="template .npz (default: anny-7k under the data root)")
+
+
+def _inbox_flags(q) -> None:
+    q.add_argument("--settle", type=float, default=10.0, metavar="SECONDS",
+                   help="a file counts as complete once unmodified this long (default 10); files named "
+                        "*.part, *.tmp, *.partial, *.crdownload or .* are always left alone")
+    q.add_argument("--round-at", type=int, default=10, metavar="N",
+                   help="start a round once N new scans are pending (default 10; 0: never)")
+
+
+def _add_template(sub) -> None:
+    t = sub.add_parser("template", help="build or export the body template (anny-7k)",
+                       description="build or export the body template (anny-7k)")
     tsub = t.add_subparsers(dest="template_command", required=True, metavar="ACTION")
     b = tsub.add_parser("build", help="build the anny-7k template from Anny (cached; rebuilt only when its "
                                       "inputs change)")
@@ -406,11 +437,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("out", help="output folder")
     e.set_defaults(func=cmd_template_export)
 
-    i = sub.add_parser("init", help="create an empty workspace folder")
+
+def _add_init(sub) -> None:
+    i = sub.add_parser("init", help="create an empty workspace folder",
+                       description="create an empty workspace folder")
     i.add_argument("workspace")
     i.set_defaults(func=cmd_init)
 
-    s = sub.add_parser("synth", help="generate a synthetic scan collection with ground truth into a workspace "
+
+def _add_synth(sub) -> None:
+    s = sub.add_parser("synth", help="generate a synthetic scan collection with ground truth",
+                       description="generate a synthetic scan collection with ground truth into a workspace "
                                      "(deterministic for a seed; resumes where it stopped)")
     s.add_argument("workspace")
     s.add_argument("--preset", choices=["tiny", "small", "paper"], default="small",
@@ -420,50 +457,50 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 
-    g = sub.add_parser("ingest", help="validate scan files and bring them into a workspace; bad files are "
+
+def _add_ingest(sub) -> None:
+    g = sub.add_parser("ingest", help="validate scan files and bring them into a workspace",
+                       description="validate scan files and bring them into a workspace; bad files are "
                                       "quarantined with their reason, never deleted")
     g.add_argument("workspace")
-    g.add_argument("files", nargs="*", help="scan files (PLY, OBJ, STL, OFF, XYZ, PTS, NPZ); default: the inbox")
+    g.add_argument("files", nargs="*", help=f"scan files ({SCAN_TYPES}); default: the inbox")
     g.add_argument("--split", default="unregistered")
     g.add_argument("--units", choices=["m", "mm"], help="override unit detection")
     g.add_argument("--up-axis", choices=["y", "z"], help="override up-axis detection")
     g.add_argument("--copy", action="store_true", help="copy instead of moving the files")
     g.set_defaults(func=cmd_ingest)
 
-    c = sub.add_parser("scans", help="summarize a workspace's scans table")
+
+def _add_scans(sub) -> None:
+    c = sub.add_parser("scans", help="summarize a workspace's scans table",
+                       description="summarize a workspace's scans table")
     c.add_argument("workspace")
     c.set_defaults(func=cmd_scans)
 
-    def config_flags(q):
-        q.add_argument("--config", help="settings file (JSON or YAML) of a BlissConfig: k, fit, njf, use_njf, "
-                                        "threshold_ceiling_mm, max_workers, ...; flags below override it")
-        q.add_argument("--k", type=int, help="PCA components (default 11)")
-        q.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
-        q.add_argument("--ceiling-mm", type=float, help="absolute cap of the acceptance threshold, mm (default 20)")
-        q.add_argument("--njf-epochs", type=int, help="training epochs of the deformation model per round")
-        q.add_argument("--pca-only", action="store_true", help="no deformation model (X' = X0)")
-        q.add_argument("--dask", nargs="?", const="", metavar="ADDRESS",
-                       help="run the per-scan tasks on Dask: a LocalCluster, or the scheduler at ADDRESS")
-        q.add_argument("--template", help="template .npz (default: anny-7k under the data root)")
 
-    for name in ("bootstrap", "run"):
-        r = sub.add_parser(name, help="run BLiSS rounds on a workspace (Prefect flow; resumes where it stopped)"
-                           if name == "bootstrap" else "same as bootstrap",
-                           description="Run BLiSS rounds (PCA rebuild, NJF retrain, register, score, threshold, "
-                                       "accept) until the workspace has --rounds rounds, nothing is pending, or a "
-                                       "round accepts nothing. Completed rounds are kept; an interrupted round is "
-                                       "finished, reusing what it computed. Results: WORKSPACE/tables (scores, "
-                                       "candidates, registrations, rounds, evaluations), WORKSPACE/rounds/NNN (models), "
-                                       "WORKSPACE/reports; progress and artifacts in the Prefect UI when "
-                                       "PREFECT_API_URL points at a server.")
-        r.add_argument("workspace")
-        r.add_argument("--rounds", type=int, help="total rounds the workspace should have (default 3)")
-        config_flags(r)
-        r.set_defaults(func=cmd_bootstrap)
+def _add_bootstrap(sub, name: str = "bootstrap") -> None:
+    r = sub.add_parser(name, help="run BLiSS rounds on a workspace (resumable)" if name == "bootstrap"
+                       else "same as bootstrap",
+                       description="Run BLiSS rounds (PCA rebuild, deformer retrain, register, score, threshold, "
+                                   "accept) until the workspace has --rounds rounds, nothing is pending, or a "
+                                   "round accepts nothing. Completed rounds are kept; an interrupted round is "
+                                   "finished, reusing what it computed. Results: WORKSPACE/tables (scores, "
+                                   "candidates, registrations, rounds, evaluations), WORKSPACE/rounds/NNN (models), "
+                                   "WORKSPACE/reports; progress and artifacts in the Prefect UI when "
+                                   "PREFECT_API_URL points at a server.")
+    r.add_argument("workspace")
+    r.add_argument("--rounds", type=int, help="total rounds the workspace should have (default 3)")
+    _config_flags(r)
+    r.set_defaults(func=cmd_bootstrap)
 
-    rg = sub.add_parser("register", help="register scan files with a trained round's model: canonical and posed "
-                                         "PLY per scan plus registrations.parquet",
-                        description="Register scan files (PLY, OBJ, STL, OFF, XYZ, PTS, NPZ; metres or millimetres) "
+
+def _add_run(sub) -> None:
+    _add_bootstrap(sub, "run")
+
+
+def _add_register(sub) -> None:
+    rg = sub.add_parser("register", help="register scan files with a trained round's model",
+                        description=f"Register scan files ({SCAN_TYPES}; metres or millimetres) "
                                     "with the latest (or --round) completed round's model. Writes "
                                     "DIR/<stem>.canonical.ply and DIR/<stem>.posed.ply (template topology and vertex "
                                     "order; the posed one overlays the scan in its own frame, in metres) and "
@@ -477,13 +514,17 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--up-axis", choices=["y", "z"], help="override up-axis detection")
     rg.set_defaults(func=cmd_register)
 
-    ev = sub.add_parser("evaluate", help="v2v / v2p of PCA only and PCA + NJF on the held-out eval split")
+
+def _add_evaluate(sub) -> None:
+    ev = sub.add_parser("evaluate", help="v2v / v2p of a round's model on the eval split",
+                       description="v2v / v2p of PCA only and PCA + deformer on the held-out eval split")
     ev.add_argument("workspace")
     ev.add_argument("--round", type=int, help="round to evaluate (default: the latest completed)")
     ev.set_defaults(func=cmd_evaluate)
 
-    dm = sub.add_parser("demo", help="synthesize the small preset into data/demo, run the bootstrap, print where "
-                                     "the results and reports are",
+
+def _add_demo(sub) -> None:
+    dm = sub.add_parser("demo", help="synthesize the demo collection and bootstrap it",
                         description="The whole pipeline on a synthetic collection: build the template if needed, "
                                     "synthesize a collection (resumable), run BLiSS rounds with the embedded Prefect "
                                     "default (no server to start), and print the rounds table and where the "
@@ -493,15 +534,19 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--seed", type=int, default=0)
     dm.add_argument("--rounds", type=int, help="total rounds (default 3)")
     dm.add_argument("--quiet", action="store_true", help="no progress bar while synthesizing")
-    config_flags(dm)
+    _config_flags(dm)
     dm.set_defaults(func=cmd_demo)
 
-    st = sub.add_parser("status", help="rounds, counts and the latest figures of a workspace")
+
+def _add_status(sub) -> None:
+    st = sub.add_parser("status", help="rounds, counts and latest figures of a workspace",
+                       description="rounds, counts and the latest figures of a workspace")
     st.add_argument("workspace")
     st.set_defaults(func=cmd_status)
 
-    bm = sub.add_parser("benchmark", help="the paper's protocol on a synthetic collection: arms, figures, peer, "
-                                          "speed; report in WORKSPACE/reports/benchmark",
+
+def _add_benchmark(sub) -> None:
+    bm = sub.add_parser("benchmark", help="the paper's protocol on a synthetic collection",
                         description="Run the benchmark arms (BLiSS PCA + NJF, PCA only, FULL ANNOTATION, the two "
                                     "non-rigid baselines, label efficiency), each in its own workspace under "
                                     "WORKSPACE/reports/benchmark/arms (resumable; finished arms are skipped), then "
@@ -523,26 +568,21 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--quiet", action="store_true", help="no progress bar while synthesizing")
     bm.set_defaults(func=cmd_benchmark)
 
-    def inbox_flags(q):
-        q.add_argument("--settle", type=float, default=10.0, metavar="SECONDS",
-                       help="a file counts as complete once unmodified this long (default 10); files named "
-                            "*.part, *.tmp, *.partial, *.crdownload or .* are always left alone")
-        q.add_argument("--round-at", type=int, default=10, metavar="N",
-                       help="start a round once N new scans are pending (default 10; 0: never)")
 
-    ib = sub.add_parser("inbox", help="run the ingest flow once: ingest the inbox, register new scans with the "
-                                      "latest round, run a round if enough are pending",
+def _add_inbox(sub) -> None:
+    ib = sub.add_parser("inbox", help="run the ingest flow once on the workspace's inbox",
                         description="The ingest flow once (what `bliss serve` runs on a schedule): every complete "
                                     "inbox file is validated and moved into scans/ or quarantine/, recorded in the "
                                     "scans table, registered with the latest round's model, and a round runs when "
                                     "at least --round-at new scans are pending.")
     ib.add_argument("workspace")
-    inbox_flags(ib)
-    config_flags(ib)
+    _inbox_flags(ib)
+    _config_flags(ib)
     ib.set_defaults(func=cmd_inbox, rounds=None)
 
-    sv = sub.add_parser("serve", help="serve the workspace's deployments: the inbox ingest on an interval and "
-                                      "the next round on a cron (needs PREFECT_API_URL)",
+
+def _add_serve(sub) -> None:
+    sv = sub.add_parser("serve", help="serve the ingest and next-round deployments",
                         description="Serve two Prefect deployments until SIGTERM / Ctrl-C: ingest/NAME (the inbox "
                                     "ingest every --interval seconds, one run at a time) and next-round/NAME (one more "
                                     "round on --round-cron, or when the ingest triggers it). Needs a Prefect server: "
@@ -552,12 +592,13 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--interval", type=float, default=60.0, metavar="SECONDS", help="ingest interval (default 60)")
     sv.add_argument("--round-cron", default="0 2 * * *", metavar="CRON",
                     help="cron of the round deployment (default '0 2 * * *'; 'none': no schedule)")
-    inbox_flags(sv)
-    config_flags(sv)
+    _inbox_flags(sv)
+    _config_flags(sv)
     sv.set_defaults(func=cmd_serve, rounds=None)
 
-    se = sub.add_parser("server", help="start a local Prefect server with the UI (PostgreSQL with --database-url; "
-                                       "basic auth required beyond loopback)",
+
+def _add_server(sub) -> None:
+    se = sub.add_parser("server", help="start a local Prefect server with the UI",
                         description="Run `prefect server start` with the settings this pipeline needs: the UI on "
                                     "http://HOST:PORT, SQLite in $PREFECT_HOME or PostgreSQL with --database-url, basic "
                                     "auth with --auth (required when HOST is not a loopback address), no telemetry.")
@@ -569,6 +610,28 @@ def build_parser() -> argparse.ArgumentParser:
                                                             "$PREFECT_SERVER_API_AUTH_STRING)")
     se.add_argument("--ui-api-url", help="API URL as the browser reaches it (default http://HOST:PORT/api)")
     se.set_defaults(func=cmd_server)
+
+
+class _OneLineCommands(argparse.HelpFormatter):
+    """`bliss --help` with each command and its help on one line (argparse measures the command names without
+    the indent it prints them with, so the longest would go on a line of their own)."""
+
+    def add_argument(self, action):
+        super().add_argument(action)
+        if isinstance(action, argparse._SubParsersAction):
+            self._action_max_length += 2 * self._indent_increment
+
+
+COMMANDS = (_add_template, _add_init, _add_synth, _add_ingest, _add_scans, _add_bootstrap, _add_run, _add_register,
+            _add_evaluate, _add_demo, _add_status, _add_benchmark, _add_inbox, _add_serve, _add_server)
+"""One function per command, in the order `bliss --help` lists them."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bliss", description=_DESCRIPTION, formatter_class=_OneLineCommands)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in COMMANDS:
+        add(sub)
     return p
 
 

@@ -16,7 +16,7 @@ Prints the machine, then
    10-minute budget. --long F also trains F x epochs and compares.
 3. --real: the round's own path instead of stand-ins. A PCA (k = 11) of the registered_pca manual
    registrations (as tasks/rounds.py rebuild_pca); pairs from g(S) exactly as tasks/scans.py prepare_pair
-   (`registration.deform_pair`, with the fitted pose for the pose correction), the pairs whose fit failed
+   (`register.deform_pair`, with the fitted pose for the pose correction), the pairs whose fit failed
    left out as retrain_njf does; the eval scans
    registered and scored exactly as evaluate_scan (`register_points`, `evaluate_registration`). Prints eval
    v2v (cm) PCA only vs PCA + NJF, median and mean, and the training time.
@@ -133,12 +133,17 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
     """Section 3 of the module doc: the round's path (g, un-posed scan, NJF, evaluation)."""
     import pandas as pd
 
-    from bliss_core import registration, tables
+    from bliss_core import tables
+    from bliss_core.config import BlissConfig
+    from bliss_core.deformers import NJFDeformer
     from bliss_core.fit import FitModel
+    from bliss_core.models import RoundModel
+    from bliss_core.register import deform_pair, evaluate_registration, register_points
+    from bliss_core.selection import pair_usable
     from bliss_core.workspace import Workspace, load_scan
 
     ws = Workspace.open(workspace)
-    cfg = registration.BlissConfig(njf=config)
+    cfg = BlissConfig(njf=config)
     scans = pd.read_parquet(ws.table_path("scans"))
     regs = pd.read_parquet(ws.table_path("registrations"))
     manual = regs[regs.source == "manual"].set_index("scan_id")
@@ -149,8 +154,8 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
     t0 = time.perf_counter()
     samples, skipped = [], []
     for scan_id in ids("registered_deform"):
-        x0, canonical, fit = registration.deform_pair(fit_model, load_scan(ws, scan_id).points)
-        if not registration.njf_pair_usable(fit.fit_chamfer_mm, cfg):
+        x0, canonical, fit = deform_pair(fit_model, load_scan(ws, scan_id).points)
+        if not pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
             skipped.append(f"{scan_id} ({fit.fit_chamfer_mm:.0f} mm)")
             continue
         target = tables.list_to_verts(manual.loc[scan_id, "verts"])
@@ -168,14 +173,14 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
         print(f"  pose correction: ridge weight {'none' if weight is None else f'{weight:g}'}; RMS vertex error "
               f"over the pairs {history['x0_rmse_cm']:.2f} cm for X0, {history['correction_loo_rmse_cm']:.2f} cm "
               "with the leave-one-out correction")
-    round_model = registration.RoundModel(template, fit_model, system, model, cfg, "bm_njf-real")
+    round_model = RoundModel(template, fit_model, NJFDeformer(system, model, None), cfg, "bm_njf-real")
     rows, njf_s = [], []
     for scan_id in ids("eval")[:eval_limit]:
         truth = synth.load_truth(ws.truth_dir / f"{scan_id}.npz")["canonical_verts"]
-        reg = registration.register_points(round_model, load_scan(ws, scan_id).points)
-        rows.append(registration.evaluate_registration(reg.x0, reg.verts, truth, template.faces))
-        njf_s.append(reg.seconds_njf)
-    pca, deformed = (np.array([r[k] for r in rows]) for k in ("v2v_pca_cm", "v2v_njf_cm"))
+        reg = register_points(round_model, load_scan(ws, scan_id).points)
+        rows.append(evaluate_registration(reg.x0, reg.verts, truth, template.faces))
+        njf_s.append(reg.seconds_deform)
+    pca, deformed = (np.array([r[k] for r in rows]) for k in ("v2v_pca_cm", "v2v_deformer_cm"))
     print(f"  eval v2v (cm, {len(rows)} scans): PCA only median {np.median(pca):.3f} mean {pca.mean():.3f}; "
           f"PCA + NJF median {np.median(deformed):.3f} mean {deformed.mean():.3f} "
           f"({100 * (pca.mean() - deformed.mean()) / pca.mean():+.1f} % lower mean); NJF better on "

@@ -3,8 +3,8 @@
 Run:  .venv/bin/python -m benchmarks.bm_round [--preset tiny|small] [--repeats 2] [--workspace SRC]
       [--stock-server] [--task-runs-only]
 
-(a) "plain": every task's `.fn`, in the flow's order, on a thread pool of the flow's worker count (the same
-    per-scan and per-round work, the same report files, no Prefect);
+(a) "plain": bliss_core.round.run_round (the same steps as the flow, the same report files, no Prefect) with a
+    thread pool of the flow's worker count as its map;
 (b) "flow": the Prefect round flow (flows.round.round_flow, with the task runner the bootstrap gives it).
 Round 1 runs on a fresh copy of the workspace each time, interleaved a, b, b, a, a, b ... in one process (neither
 way always goes first; the CPU of the process's background threads, Prefect's own, is printed per run), after a
@@ -172,52 +172,20 @@ def idle_server_rate(seconds: float = 10.0) -> float:
 
 
 def plain_round(workspace: str, number: int, cfg, template: str) -> dict:
-    """round_flow's work without Prefect: each task's .fn, in the flow's order, on cfg.workers threads."""
-    from flows.round import write_round_report
-    from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
-                       register_scan, retrain_njf, score_scan, start_round)
-    from tasks._common import open_workspace
+    """The round without Prefect: bliss_core.round.run_round on a thread pool of cfg.workers threads."""
+    from bliss_core.round import run_round
 
-    t_start = time.perf_counter()
-    ws = open_workspace(workspace)
-    plan = start_round.fn(workspace, number, cfg.to_dict(), template)
-    timings = {}
     with ThreadPoolExecutor(max_workers=cfg.workers) as pool:
-        t = time.perf_counter()
-        rebuild_pca.fn(workspace, number, plan["r_pca"])
-        timings["pca"] = time.perf_counter() - t
-
-        t = time.perf_counter()
-        pairs = [f.result() for f in [pool.submit(prepare_pair.fn, workspace, number, s) for s in plan["r_deform"]]
-                 ] if cfg.trains_njf else []
-        model = retrain_njf.fn(workspace, number, pairs)
-        timings["deform"] = time.perf_counter() - t
-
-        t = time.perf_counter()
-        evals = plan["eval"] if cfg.evaluate_rounds else []
-        registered = [pool.submit(register_scan.fn, workspace, number, s) for s in plan["pending"]]
-        scored = [pool.submit(lambda f: score_scan.fn(workspace, number, f.result()), f) for f in registered]
-        evaluated = [pool.submit(evaluate_scan.fn, workspace, number, s) for s in evals]
-        scores = [f.result() for f in scored]
-        [f.result() for f in evaluated]
-        timings["register"] = time.perf_counter() - t
-
-        scores.sort(key=lambda s: s["scan_id"])
-        th = compute_threshold.fn(scores, cfg.threshold_ceiling_mm)
-        decisions = [f.result() for f in [pool.submit(prune_scan.fn, s, th["threshold_mm"]) for s in scores]]
-    timings["total"] = time.perf_counter() - t_start
-    row = commit_round.fn(workspace, number, plan, decisions, th, timings)
-    write_round_report(ws, number, row, th, scores, model)
-    return dict(row=row)
+        return dict(row=run_round(workspace, number, cfg, map_fn=pool.map, template=template))
 
 
 def task_run_count(workspace: Path, cfg) -> int:
     """Task runs of round 1's flow, from the plan in its round.json: start, PCA, pairs, NJF, register + score +
     prune per pending scan, evaluations, threshold, commit."""
-    from bliss_core.registration import RoundPaths, read_json
+    from bliss_core.round_store import RoundPaths, read_json
 
     plan = read_json(RoundPaths(workspace / "rounds", 1).info)["plan"]
-    return (5 + (plan["n_deform"] if cfg.trains_njf else 0) + 3 * plan["n_pending"]
+    return (5 + (plan["n_deform"] if cfg.trains else 0) + 3 * plan["n_pending"]
             + (plan["n_eval"] if cfg.evaluate_rounds else 0))
 
 
@@ -287,9 +255,9 @@ def main(argv=None) -> int:
     default_cache_dirs(DATA / "cache")
     from prefect import flow
 
-    from bliss_core.registration import BlissConfig
-    from flows._runtime import configure_embedded_server, resolve_template
-    from tasks._common import clear_model_cache
+    from bliss_core.config import BlissConfig
+    from flows._runtime import configure_embedded_server, prepare_flow_process, resolve_template
+    from tasks import MODELS
 
     embedded = False if args.stock_server else configure_embedded_server()  # what `bliss` does
     cfg = BlissConfig()  # the demo's settings
@@ -300,6 +268,7 @@ def main(argv=None) -> int:
         return None
 
     start = measured(warm_up)
+    prepare_flow_process()  # what the bootstrap does once per process
     idle = idle_server_rate()
     server = ("outside server (PREFECT_API_URL)" if server_process() is None else
               "temporary server, " + ("UI-only services off (configure_embedded_server)" if embedded else
@@ -314,7 +283,7 @@ def main(argv=None) -> int:
         for way in ("plain", "flow") if i % 2 == 0 else ("flow", "plain"):  # ABBA: neither way always goes first
             ws = home / f"{way}-{i}"
             fresh_copy(src, ws)
-            clear_model_cache()  # each run loads its models like a fresh round
+            MODELS.clear()  # each run loads its models like a fresh round (run_round has a cache of its own)
             load = os.getloadavg()[0]
             m = measured(lambda: ways[way](str(ws), 1, cfg, template), idle)
             row = m.pop("value")["row"]

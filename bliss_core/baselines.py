@@ -56,6 +56,7 @@ from pykdtree.kdtree import KDTree
 
 from bliss_core import skinning
 from bliss_core.chamfer import ScanIndex, as_points, chamfer, kdtree_threads
+from bliss_core.checks import is_int, is_number
 from bliss_core.errors import ConfigError, ScanError, TemplateError
 from bliss_core.poisson import factorize
 from bliss_core.template import Template
@@ -116,25 +117,25 @@ class NonRigidConfig:
                               f"got {self.weight!r}.")
         for name in ("model_to_scan_weight", "scan_to_model_weight"):
             value = getattr(self, name)
-            if not (_number(value) and value >= 0):
+            if not (is_number(value) and value >= 0):
                 raise ConfigError(f"non-rigid config: {name} must be a number >= 0, got {value!r}.")
         if self.model_to_scan_weight + self.scan_to_model_weight <= 0:
             raise ConfigError("non-rigid config: model_to_scan_weight and scan_to_model_weight are both 0; "
                               "at least one data term is needed.")
-        if not (_integer(self.iterations) and self.iterations >= 0):
+        if not (is_int(self.iterations) and self.iterations >= 0):
             raise ConfigError(f"non-rigid config: iterations must be an integer >= 0, got {self.iterations!r}.")
         if not _positive(self.tolerance_m):
             raise ConfigError(f"non-rigid config: tolerance_m must be > 0, got {self.tolerance_m!r}.")
-        if not (_number(self.trim_fraction) and 0 <= self.trim_fraction < 1):
+        if not (is_number(self.trim_fraction) and 0 <= self.trim_fraction < 1):
             raise ConfigError(f"non-rigid config: trim_fraction must be in [0, 1), got {self.trim_fraction!r}.")
         if self.max_distance_m is not None and not _positive(self.max_distance_m):
             raise ConfigError(f"non-rigid config: max_distance_m must be > 0 or None, got {self.max_distance_m!r}.")
-        if self.scan_points is not None and not (_integer(self.scan_points) and self.scan_points >= 1):
+        if self.scan_points is not None and not (is_int(self.scan_points) and self.scan_points >= 1):
             raise ConfigError(f"non-rigid config: scan_points must be a positive integer or None (all points), "
                               f"got {self.scan_points!r}.")
-        if not _integer(self.seed):
+        if not is_int(self.seed):
             raise ConfigError(f"non-rigid config: seed must be an integer, got {self.seed!r}.")
-        if self.threads is not None and not (_integer(self.threads) and self.threads >= 1):
+        if self.threads is not None and not (is_int(self.threads) and self.threads >= 1):
             raise ConfigError(f"non-rigid config: threads must be a positive integer or None, got {self.threads!r}.")
 
     @property
@@ -143,16 +144,8 @@ class NonRigidConfig:
         return float(_DEFAULT_WEIGHT[self.kind] if self.weight is None else self.weight)
 
 
-def _number(x) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and np.isfinite(x)
-
-
 def _positive(x) -> bool:
-    return _number(x) and x > 0
-
-
-def _integer(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+    return is_number(x) and x > 0
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,4 +1,5 @@
-"""Pictures and markdown of the benchmark report, off-screen with matplotlib (Agg); no Prefect here.
+"""Rendering: pictures and markdown of the round and benchmark reports, off-screen with matplotlib (Agg), and
+meshes written as PLY; no Prefect here.
 
 Meshes are drawn orthographically along the canonical depth axis (y; z up, x across), as flat-shaded
 triangles sorted back to front (painter's algorithm) with the faces turned away from the viewer left out.
@@ -17,7 +18,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["markdown_table", "render_error_maps", "render_histograms", "render_lines", "render_shape_modes"]
+__all__ = ["markdown_table", "render_error_maps", "render_histogram_png", "render_histograms", "render_lines",
+           "render_shape_modes", "write_mesh_ply"]
 
 
 def _figure(width: float, height: float):
@@ -64,6 +66,44 @@ def _draw_mesh(ax, verts: np.ndarray, faces: np.ndarray, face_values: np.ndarray
     ax.set_ylim(xy[..., 1].min() - 0.02, xy[..., 1].max() + 0.02)
     ax.set_aspect("equal")
     ax.axis("off")
+
+
+def render_histogram_png(series: Mapping[str, Sequence[float]], *, xlabel: str, title: str,
+                         vline: float | None = None, vline_label: str = "") -> bytes:
+    """A PNG (bytes) of overlaid histograms, one per named series (e.g. v2v of PCA only and PCA + deformer),
+    with an optional vertical line (e.g. the threshold) at `vline`; missing and non-finite values left out."""
+    fig = _figure(5.0, 3.0)
+    ax = fig.subplots()
+    values = {k: np.asarray([v for v in vs if v is not None and math.isfinite(v)]) for k, vs in series.items()}
+    finite = [v for v in values.values() if v.size]
+    if finite:
+        allv = np.concatenate(finite)
+        bins = np.linspace(float(allv.min()), float(allv.max()) + 1e-9, 16)
+        for label, v in values.items():
+            if v.size:
+                ax.hist(v, bins=bins, alpha=0.55, label=f"{label} (median {np.median(v):.2f})")
+    if vline is not None and math.isfinite(vline):
+        ax.axvline(vline, color="k", linestyle="--", label=vline_label or f"{vline:.2f}")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("scans")
+    ax.set_title(title, fontsize=10)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def write_mesh_ply(path: Path, verts, faces) -> Path:
+    """A mesh (V, 3) vertices, (F, 3) faces in template vertex order (trimesh, process=False), as binary PLY,
+    written atomically."""
+    import trimesh
+
+    from bliss_core.tables import atomic_open
+
+    data = trimesh.Trimesh(np.asarray(verts, np.float64), np.asarray(faces), process=False).export(file_type="ply")
+    with atomic_open(path) as f:
+        f.write(data)
+    return Path(path)
 
 
 def render_error_maps(verts_by_title: Mapping[str, np.ndarray], errors_by_title: Mapping[str, np.ndarray], faces,
@@ -187,3 +227,72 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine() or "unknown cpu"
+
+
+def _fmt(v, unit: str) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f} {unit}"
+
+
+def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Sequence[Mapping],
+                       model_version: str) -> tuple[str, list[tuple[str, bytes]]]:
+    """reports/round-NNN.md and its histograms (PNG) for a committed round of workspace `ws`: its `rounds` row,
+    threshold record, scores and model version. Returns (markdown body, [(name, png bytes)])."""
+    from bliss_core import tables
+    from bliss_core.round_store import round_config
+
+    deformer = f"PCA + {round_config(ws, number).deformer}"
+    evals = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)
+    evals = evals[(evals["round"] == number) & (evals["model_version"] == model_version)]
+    images = []
+    if len(evals):
+        png = render_histogram_png({"PCA only": evals["v2v_pca_cm"], deformer: evals["v2v_deformer_cm"]},
+                                   xlabel="v2v (cm)", title=f"round {number}: held-out v2v error")
+        (ws.reports_dir / f"round-{number:03d}-v2v.png").write_bytes(png)
+        images.append(("held-out v2v", png))
+    png = render_histogram_png({"candidates": [s["chamfer_mm"] for s in scores]}, xlabel="Chamfer to the scan (mm)",
+                               title=f"round {number}: scores of the pending scans", vline=th["threshold_mm"],
+                               vline_label=f"threshold {th['threshold_mm']:.2f} mm")
+    (ws.reports_dir / f"round-{number:03d}-scores.png").write_bytes(png)
+    images.append(("scores and threshold", png))
+    cap = f" (capped at the ceiling of {th['ceiling_mm']:g} mm)" if th.get("capped") else ""
+    body = "\n".join([
+        f"# BLiSS round {number}",
+        "",
+        f"- shape space built from **{row['n_pca']}** registrations; deformation model from {row['n_deform']} pairs",
+        f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
+        f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = best {_fmt(th['min_mm'], 'mm')} + spread "
+        f"{_fmt(th['std_mm'], 'mm')}{cap}",
+        f"- held-out v2v: PCA only {_fmt(row['v2v_pca_cm'], 'cm')}, {deformer} {_fmt(row['v2v_deformer_cm'], 'cm')}"
+        + (f" over {len(evals)} scans" if len(evals) else ""),
+        f"- model version `{model_version}`",
+        f"- seconds: PCA {row['seconds_pca']:.1f}, deformation {row['seconds_deform']:.1f}, registering "
+        f"{row['seconds_register']:.1f}, total {row['seconds_total']:.1f}",
+        "",
+    ])
+    files = "\n".join(f"![{name}](round-{number:03d}-{'v2v' if 'v2v' in name else 'scores'}.png)"
+                      for name, _ in images)
+    (ws.reports_dir / f"round-{number:03d}.md").write_text(body + "\n" + files + "\n")
+    return body, images
+
+
+def machine_info(project_root: Path | None = None) -> dict:
+    """What a measurement ran on: CPU model, cores, load average (1, 5, 15 min), Python and torch versions, the
+    git commit of `project_root` (default: this project; "with uncommitted changes" when dirty) and the UTC date."""
+    import os
+    import subprocess
+    from datetime import datetime, timezone
+
+    root = Path(project_root or Path(__file__).resolve().parents[1])
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = "", ""
+    import torch
+
+    return dict(cpu=cpu_model(), cores=os.cpu_count(), load_average=[round(x, 2) for x in os.getloadavg()],
+                python=platform.python_version(), torch=torch.__version__,
+                commit=(commit + (" (with uncommitted changes)" if dirty else "")) or "unknown",
+                date=datetime.now(timezone.utc).isoformat(timespec="seconds"))

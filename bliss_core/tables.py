@@ -98,12 +98,51 @@ ROUNDS = _schema(
     _field("threshold_mm", pa.float64()),
     _field("n_accepted", pa.int64()),
     _field("v2v_pca_cm", pa.float64(), nullable=True, doc="eval v2v, PCA only; null without truth"),
-    _field("v2v_njf_cm", pa.float64(), nullable=True, doc="eval v2v, PCA + NJF; null without truth"),
+    _field("v2v_deformer_cm", pa.float64(), nullable=True,
+           doc="eval v2v, PCA + the round's deformer (NJF, a baseline, or none); null without truth"),
     _field("seconds_pca", pa.float64()),
     _field("seconds_deform", pa.float64()),
     _field("seconds_register", pa.float64()),
     _field("seconds_total", pa.float64()),
 )
+
+EVALUATIONS = _schema(
+    "evaluations",
+    _field("round", pa.int32()),
+    _field("scan_id", pa.string()),
+    _field("v2v_pca_cm", pa.float64(), doc="canonical X0 (PCA only) vs truth, mean vertex distance"),
+    _field("v2v_deformer_cm", pa.float64(), doc="canonical X' (PCA + the round's deformer) vs truth"),
+    _field("v2p_pca_cm", pa.float64(), doc="X0 vertices to the true surface"),
+    _field("v2p_deformer_cm", pa.float64(), doc="X' vertices to the true surface"),
+    _field("fit_chamfer_mm", pa.float64()),
+    _field("chamfer_mm", pa.float64()),
+    _field("model_version", pa.string()),
+    _field("seconds", pa.float64()),
+)
+"""Per-round evaluation of the eval split against its ground truth (rows of `bliss_core.register.evaluate_registration`)."""
+
+REGISTER_OUTPUT = _schema(
+    "registrations_out",
+    _field("scan", pa.string(), doc="the scan file as given"),
+    _field("stem", pa.string(), doc="output name: DIR/<stem>.canonical.ply, DIR/<stem>.posed.ply"),
+    _field("sha256", pa.string(), doc="'' when the file could not be read"),
+    _field("status", pa.string(), doc="'ok' or 'failed'"),
+    _field("reason", pa.string(), doc="failure code ('' when ok), e.g. unreadable, implausible_size"),
+    _field("message", pa.string()),
+    _field("chamfer_mm", pa.float64(), doc="posed registration vs scan (NaN when failed)"),
+    _field("fit_chamfer_mm", pa.float64(), doc="posed PCA fit vs scan"),
+    _field("converged", pa.bool_()),
+    _field("betas", _FLOATS, doc="whitened shape coefficients (K)"),
+    _field("pose", _FLOATS, doc="pose theta (J*3 + 3), in the pipeline frame (metres, z up, floor z=0)"),
+    _field("to_pipeline", _FLOATS, doc="4x4 row-major map from the file's frame and units to the pipeline frame"),
+    _field("units", pa.string()),
+    _field("canonical_path", pa.string()),
+    _field("posed_path", pa.string()),
+    _field("round", pa.int32()),
+    _field("model_version", pa.string()),
+    _field("seconds", pa.float64()),
+)
+"""`bliss register`'s DIR/registrations.parquet: one row per scan file (DESIGN.md section 4)."""
 
 SCHEMAS: dict[str, pa.Schema] = {
     "scans": SCANS,
@@ -111,7 +150,11 @@ SCHEMAS: dict[str, pa.Schema] = {
     "candidates": CANDIDATES,
     "registrations": REGISTRATIONS,
     "rounds": ROUNDS,
+    "evaluations": EVALUATIONS,
 }
+
+RENAMED_COLUMNS = {"v2v_njf_cm": "v2v_deformer_cm", "v2p_njf_cm": "v2p_deformer_cm"}
+"""Columns of older versions (old name -> name now), renamed when a table is read."""
 
 
 def schema_for(name_or_schema: str | pa.Schema) -> pa.Schema:
@@ -273,6 +316,7 @@ def read_arrow(path, name_or_schema: str | pa.Schema) -> pa.Table:
             f"cannot read table {table_name(schema)!r} from {path}: {exc}; "
             "restore it from a backup or delete it to recompute"
         ) from None
+    table = _renamed(table, schema)
     missing = [n for n in schema.names if n not in table.schema.names]
     if missing:
         raise WorkspaceError(
@@ -283,6 +327,13 @@ def read_arrow(path, name_or_schema: str | pa.Schema) -> pa.Table:
         return table.select(schema.names).cast(schema)
     except (pa.ArrowException, ValueError) as exc:
         raise WorkspaceError(f"table file {path} does not match table {table_name(schema)!r}: {exc}") from None
+
+
+def _renamed(table: pa.Table, schema: pa.Schema) -> pa.Table:
+    """`table` with the columns of older versions (RENAMED_COLUMNS) under their names in `schema`."""
+    names = [RENAMED_COLUMNS.get(n, n) if RENAMED_COLUMNS.get(n) in schema.names
+             and RENAMED_COLUMNS[n] not in table.schema.names else n for n in table.schema.names]
+    return table if names == table.schema.names else table.rename_columns(names)
 
 
 def read_table(path, name_or_schema: str | pa.Schema) -> pd.DataFrame:

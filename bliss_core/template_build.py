@@ -214,3 +214,22 @@ def _offset_mm(decimated: np.ndarray, mapped: np.ndarray) -> dict:
 def load_or_build(data_root: Path) -> Template:
     """The default template, building it on first use."""
     return ensure_template(Path(data_root))[0]
+
+
+def resolve_template_file(template: str | None, data_root: Path) -> str:
+    """Path of the template file: `template`, or the default anny-7k under `data_root` (built on first use)."""
+    from bliss_core.errors import WorkspaceError
+
+    if template:
+        path = Path(template)
+        if not path.is_file():
+            raise WorkspaceError(f"template file {path} does not exist; build it with `bliss template build` "
+                                 "or pass the path of a template .npz")
+        return str(path.resolve())
+    path = template_path(data_root)
+    if not path.is_file():
+        from bliss_core.anny_body import default_cache_dirs
+
+        default_cache_dirs(Path(data_root) / "cache")
+        ensure_template(data_root)
+    return str(path.resolve())

@@ -14,28 +14,24 @@ import numpy as np
 
 from bliss_core import tables
 from bliss_core.errors import WorkspaceError
-from bliss_core.registration import BlissConfig, RoundPaths, default_data_root, read_json
+from bliss_core.config import BlissConfig, data_root
+from bliss_core.round_store import RoundPaths, read_json
 from bliss_core.workspace import Workspace
 
 
 def resolve_template(template: str | None) -> str:
     """Path of the template file: `template`, or the default anny-7k under the data root (built on first use)."""
-    if template:
-        path = Path(template)
-        if not path.is_file():
-            raise WorkspaceError(f"template file {path} does not exist; build it with `bliss template build` "
-                                 "or pass the path of a template .npz")
-        return str(path.resolve())
-    from bliss_core.template_build import template_path
+    from bliss_core.template_build import resolve_template_file
 
-    path = template_path(default_data_root())
-    if not path.is_file():
-        from bliss_core.anny_body import default_cache_dirs
-        from bliss_core.template_build import ensure_template
+    return resolve_template_file(template, data_root())
 
-        default_cache_dirs(default_data_root() / "cache")
-        ensure_template(default_data_root())
-    return str(path.resolve())
+
+def prepare_flow_process() -> None:
+    """The runtime setup of a process that runs rounds, once at its start (idempotent): the temporary server's
+    CPU priority lowered (`yield_embedded_server_cpu`) and the completed task runs' log lines dropped
+    (`quiet_task_completions`)."""
+    yield_embedded_server_cpu()
+    quiet_task_completions()
 
 
 def make_task_runner(cfg: BlissConfig):
@@ -219,8 +215,7 @@ class Progress:
 
     def step(self, n: int = 1) -> None:
         from prefect.artifacts import update_progress_artifact
-
-        from tasks._common import logger
+        from prefect.logging import get_run_logger
 
         with self._lock:
             self.done += n
@@ -228,7 +223,7 @@ class Progress:
                 self._shown = self.done
                 text = f"{self.description}: {self.done} of {self.total}"
                 update_progress_artifact(self.id, progress=100.0 * self.done / self.total, description=text)
-                logger().info(text)
+                get_run_logger().info(text)
 
 
 def cpu_count() -> int:

@@ -4,7 +4,7 @@ Arms, each a workspace of its own under WORKSPACE/reports/benchmark/arms/<arm> (
 copied; tables copied and, for some arms, re-split), run through the ordinary `bootstrap` / `round` flows, so
 each resumes where it stopped; a finished arm (arm.json complete, same settings) is skipped:
 
-- pca_njf: BLiSS PCA + NJF; pca_only: BLiSS PCA only (use_njf false);
+- pca_njf: BLiSS PCA + NJF; pca_only: BLiSS PCA only (deformer "none");
 - baseline_displacement / baseline_edge: the loop with the non-rigid baselines in place of NJF (BASELINE 1 / 2);
 - full_annotation: every scan but the eval split registered by hand (its ground truth), the unregistered
   ones split evenly between R_PCA and R_DEFORM; one round (the upper bound);
@@ -20,13 +20,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import platform
 import shutil
-import subprocess
 import time
 from dataclasses import dataclass, field, replace
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -38,9 +34,14 @@ from prefect.logging import get_run_logger
 
 from bliss_core import tables
 from bliss_core.errors import ConfigError, WorkspaceError
-from bliss_core.report import cpu_model
-from bliss_core.registration import (EVALUATIONS, BlissConfig, RoundPaths, default_data_root, read_json,
-                                     register_points, score_registration, worker_threads, write_json)
+from bliss_core.chamfer import kdtree_threads
+from bliss_core.config import BlissConfig, data_root
+from bliss_core.register import register_points, score_registration
+from bliss_core.report import machine_info
+from bliss_core.round_steps import utc_now
+from bliss_core.round_store import RoundPaths, read_json, write_json
+from bliss_core.tables import EVALUATIONS
+from bliss_core.threads import set_compute_threads
 from bliss_core.workspace import Workspace
 from flows._runtime import artifact_key, completed_rounds, resolve_template
 from flows.bootstrap import bootstrap
@@ -104,21 +105,17 @@ class Arm:
     @property
     def uses_x0(self) -> bool:
         """The arm's registration is X0 (PCA only)."""
-        return self.overrides.get("use_njf") is False
+        return self.overrides.get("deformer") == "none"
 
 
 def arms_of(scale: Scale) -> list[Arm]:
     arms = [Arm("pca_njf", "as_is", {}, scale.rounds),  # in the order they run (most needed first)
             Arm("full_annotation", "full", {}, 1),
-            Arm("pca_only", "as_is", {"use_njf": False}, scale.rounds),
+            Arm("pca_only", "as_is", {"deformer": "none"}, scale.rounds),
             Arm("baseline_displacement", "as_is", {"deformer": "displacement"}, scale.side_rounds),
             Arm("baseline_edge", "as_is", {"deformer": "edge"}, scale.side_rounds)]
     arms += [Arm(f"label_{round(100 * f)}", "label", {}, scale.side_rounds, f) for f in scale.label_fractions]
     return arms
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 def _write_parquet(df: pd.DataFrame, path: Path) -> Path:
@@ -190,7 +187,7 @@ def prepare_arm(workspace: str, arm_dir: str, arm_name: str, setup: str, fractio
     tables.write_table(tables.SCANS, scans, ws.table_path("scans"))
     tables.write_table(tables.REGISTRATIONS, regs, ws.table_path("registrations"))
     write_json(marker, dict(arm=arm_name, setup_key=setup_key, config=cfg.to_dict(), status="prepared",
-                            prepared_at=_now()))
+                            prepared_at=utc_now()))
     return cfg.to_dict()
 
 
@@ -220,7 +217,7 @@ def run_arm(workspace: str, bench_dir: Path, arm: Arm, base: dict, template: str
                                                                        config=cfg.to_dict(), template=template)
     n_done = len(completed_rounds(Workspace.open(arm_dir)))
     info = read_json(arm_dir / "arm.json")
-    info.update(status="complete", config_digest=cfg.digest(), finished_at=_now(), rounds=n_done,
+    info.update(status="complete", config_digest=cfg.digest(), finished_at=utc_now(), rounds=n_done,
                 stopped_early=n_done < arm.rounds, seconds=info.get("seconds", 0.0) + time.perf_counter() - t0)
     write_json(arm_dir / "arm.json", info)
     return dict(arm=arm.name, skipped=False, seconds=time.perf_counter() - t0)
@@ -264,7 +261,7 @@ def table2_rows(arms: list[Arm], rounds: pd.DataFrame, evals: pd.DataFrame) -> l
             continue
         last = int(r["round"].iloc[-1])
         e = evals[(evals["arm"] == a.name) & (evals["round"] == last)]
-        kind = "pca" if a.uses_x0 else "njf"
+        kind = "pca" if a.uses_x0 else "deformer"
         first = evals[(evals["arm"] == a.name) & (evals["round"] == int(r["round"].iloc[0]))]
         out.append(dict(arm=a.name, method=ARM_TITLES.get(a.name, f"BLiSS PCA + NJF from {round(100 * a.fraction)} %"),
                         rounds=last, n_pca_start=int(r["n_pca"].iloc[0]), n_pca_final=int(r["n_pca"].iloc[-1]
@@ -292,7 +289,7 @@ def heat_maps(bench_dir: str, arm_name: str) -> dict:
     from bliss_core.report import render_error_maps
     from bliss_core.synth import load_truth
     from bliss_core.workspace import load_scan
-    from tasks._common import round_model_of
+    from tasks import MODELS
 
     bench = Path(bench_dir)
     ws = _arm_ws(bench, arm_name)
@@ -303,8 +300,9 @@ def heat_maps(bench_dir: str, arm_name: str) -> dict:
     points = load_scan(ws, scan_id).points
     verts, errors, rows = {}, {}, []
     for n in done:
-        model = round_model_of(ws, n)
-        with worker_threads(1):
+        model = MODELS.round_model(ws, n)
+        set_compute_threads(1)
+        with kdtree_threads(1):
             reg = register_points(model, points)
         if n == done[0]:
             verts["round 1, X0 (PCA only)"] = reg.x0
@@ -313,7 +311,7 @@ def heat_maps(bench_dir: str, arm_name: str) -> dict:
         verts[key], errors[key] = reg.verts, per_vertex_error_cm(reg.verts, truth)
         rows.append(dict(round=n, scan_id=scan_id, v2v_cm=float(errors[key].mean()),
                          vertex_error_cm=errors[key].astype(np.float32)))
-    faces = round_model_of(ws, done[-1]).template.faces
+    faces = MODELS.round_model(ws, done[-1]).template.faces
     _write_png(render_error_maps(verts, errors, faces, title=f"{arm_name}: per-vertex error of eval scan {scan_id}"),
                bench / "fig3_heatmaps.png")
     _write_parquet(pd.DataFrame(rows), bench / "heatmaps.parquet")
@@ -330,12 +328,12 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
     from bliss_core.peers import NricpConfig, register_nricp
     from bliss_core.synth import load_truth
     from bliss_core.workspace import load_scan
-    from tasks._common import round_model_of
+    from tasks import MODELS
 
     bench = Path(bench_dir)
     ws = _arm_ws(bench, arm_name)
     last = completed_rounds(ws)[-1]
-    model = round_model_of(ws, last)
+    model = MODELS.round_model(ws, last)
     faces = model.template.faces
     evals = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
     ids = sorted(set(evals["scan_id"]))[:n_scans]
@@ -349,7 +347,8 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
         truth = load_truth(ws.truth_dir / f"{scan_id}.npz")
         canon, posed_truth = truth["canonical_verts"].astype(np.float64), truth["posed_verts"].astype(np.float64)
         points = load_scan(ws, scan_id).points
-        with worker_threads(1):
+        set_compute_threads(1)
+        with kdtree_threads(1):
             reg = register_points(model, points)
             t = time.perf_counter()
             score_registration(reg.posed, points, threads=1)
@@ -361,8 +360,8 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
                          bliss_posed_v2v_cm=v2v_cm(reg.posed, posed_truth),
                          peer_v2v_cm=v2v_cm(peer.canonical, canon), peer_v2p_cm=v2p_cm(peer.canonical, canon, faces),
                          peer_posed_v2v_cm=v2v_cm(peer.posed, posed_truth),
-                         seconds_projection=reg.seconds_fit, seconds_njf=reg.seconds_njf, seconds_score=seconds_score,
-                         seconds_bliss=reg.seconds_fit + reg.seconds_njf + seconds_score, seconds_peer=peer.seconds))
+                         seconds_projection=reg.seconds_fit, seconds_deform=reg.seconds_deform, seconds_score=seconds_score,
+                         seconds_bliss=reg.seconds_fit + reg.seconds_deform + seconds_score, seconds_peer=peer.seconds))
         log.info(f"peer on {scan_id}: BLiSS v2v {rows[-1]['bliss_v2v_cm']:.2f} cm in {rows[-1]['seconds_bliss']:.1f} s, "
                  f"nricp_amberg {rows[-1]['peer_v2v_cm']:.2f} cm in {peer.seconds:.1f} s")
         _write_parquet(pd.DataFrame(rows), path)  # after each scan: an interrupted run keeps what is done
@@ -377,7 +376,7 @@ def diversity_and_modes(bench_dir: str, source: str, arm_name: str, n_pool: int,
     from bliss_core.report import render_shape_modes
     from bliss_core.shape_space import fit_shape_space, load_shape_space
     from bliss_core.synth import load_truth
-    from tasks._common import template_of
+    from tasks import MODELS
 
     bench = Path(bench_dir)
     ws = _arm_ws(bench, arm_name)
@@ -393,7 +392,7 @@ def diversity_and_modes(bench_dir: str, source: str, arm_name: str, n_pool: int,
     div = diversity_table(spaces, n_pool=n_pool, n_samples=n_samples)
     rows = [dict(space=a, **{f"to {b}": d for b, d in row.items()}) for a, row in div["distance_cm"].items()]
     _write_parquet(pd.DataFrame(rows), bench / "table4_diversity.parquet")
-    faces = template_of(ws, done[-1]).faces
+    faces = MODELS.template(ws, done[-1]).faces
     _write_png(render_shape_modes(last.mean, last.components, last.stddev, faces,
                                   title=f"{arm_name}, round {done[-1]}: mean +- 2 sd along the top 3 components"),
                bench / "fig5_shape_modes.png")
@@ -402,23 +401,6 @@ def diversity_and_modes(bench_dir: str, source: str, arm_name: str, n_pool: int,
 
 # ----------------------------------------------------------------------------------------------------
 # The report
-
-
-def machine() -> dict:
-    """What ran it: CPU model, cores, load average, Python / torch versions, commit."""
-    cpu = cpu_model()
-    try:
-        commit = subprocess.run(["git", "-C", str(PROJECT_ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(PROJECT_ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit, dirty = "", ""
-    import torch
-
-    return dict(cpu=cpu, cores=os.cpu_count(), load_average=[round(x, 2) for x in os.getloadavg()],
-                python=platform.python_version(), torch=torch.__version__,
-                commit=(commit + (" (with uncommitted changes)" if dirty else "")) or "unknown", date=_now())
 
 
 def _ratio(a, b) -> float:
@@ -459,7 +441,7 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     done = _finished_arms(bench_dir, arms)
     rounds, evals, scores = _arm_tables(bench_dir, done)
     md = [f"# BLiSS benchmark ({scale_name} scale)", ""]
-    mach = machine()
+    mach = machine_info(PROJECT_ROOT)
     md += [f"- date: {mach['date']}; commit {mach['commit']}",
            f"- machine: {mach['cpu']}, {mach['cores']} cores, load average {mach['load_average']} at the end; "
            f"Python {mach['python']}, torch {mach['torch']}",
@@ -497,7 +479,7 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     # rounds of every arm
     md += ["## Rounds of every arm", "",
            markdown_table(rounds.sort_values(["arm", "round"]).to_dict("records"),
-                          ["arm", "round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_pca_cm", "v2v_njf_cm",
+                          ["arm", "round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_pca_cm", "v2v_deformer_cm",
                            "seconds_total"]), ""]
 
     # Figure 3
@@ -505,7 +487,7 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     panels = {}
     for n in sorted(evals.loc[evals["arm"] == main, "round"].unique()):
         e = evals[(evals["arm"] == main) & (evals["round"] == n)]
-        panels[f"round {n}"] = {"PCA only (X0)": e["v2v_pca_cm"].tolist(), "PCA + NJF (X')": e["v2v_njf_cm"].tolist()}
+        panels[f"round {n}"] = {"PCA only (X0)": e["v2v_pca_cm"].tolist(), "PCA + deformer (X')": e["v2v_deformer_cm"].tolist()}
     _write_png(render_histograms(panels, xlabel="eval v2v (cm)", title=f"{main}: eval v2v per round"),
                bench_dir / "fig3_histograms.png")
     md += ["## Figure 3 analogue", "", f"Eval v2v per round ({main}):", "", "![histograms](fig3_histograms.png)", ""]
@@ -546,9 +528,9 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     for a in sorted(label, key=lambda a: a.fraction):
         r = rounds[rounds["arm"] == a.name].sort_values("round")
         series[f"{a.name} (start {int(r['n_pca'].iloc[0])} + {int(r['n_deform'].iloc[0])})"] = (
-            r["round"].tolist(), r["v2v_njf_cm"].tolist())
+            r["round"].tolist(), r["v2v_deformer_cm"].tolist())
         rows += [dict(arm=a.name, start=f"{int(r['n_pca'].iloc[0])} + {int(r['n_deform'].iloc[0])}", round=int(x.round),
-                      n_pca=int(x.n_pca), v2v_njf_cm=x.v2v_njf_cm, v2v_pca_cm=x.v2v_pca_cm) for x in r.itertuples()]
+                      n_pca=int(x.n_pca), v2v_deformer_cm=x.v2v_deformer_cm, v2v_pca_cm=x.v2v_pca_cm) for x in r.itertuples()]
     if rows:
         _write_parquet(pd.DataFrame(rows), bench_dir / "label_efficiency.parquet")
         _write_png(render_lines(series, xlabel="round", ylabel="eval v2v, PCA + NJF (cm)",
@@ -561,7 +543,7 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     # speed
     speed = []
     if len(peer):
-        for col, what in (("seconds_projection", "projection g (pose + shape fit)"), ("seconds_njf", "NJF inference"),
+        for col, what in (("seconds_projection", "projection g (pose + shape fit)"), ("seconds_deform", "deformer inference"),
                           ("seconds_score", "scoring (Chamfer)"), ("seconds_bliss", "per scan total (g + f + score)")):
             speed.append(dict(stage=what, median_s=float(peer[col].median()), n=len(peer), source="peer.parquet"))
     main_rounds = rounds[rounds["arm"] == main]
@@ -597,7 +579,7 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
            f"NJF arms' least-squares slope: {slope:.2f} s per scan." if math.isfinite(slope) else
            f"Register stage of a round against the scans it registered ({scal['n_scans'].nunique()} sizes).", "",
            markdown_table(scal.to_dict("records")), "", "![scaling](scaling.png)", ""]
-    overhead = default_data_root() / "benchmarks" / "prefect_overhead.json"
+    overhead = data_root() / "benchmarks" / "prefect_overhead.json"
     if overhead.is_file():
         data = json.loads(overhead.read_text())
         quoted = {k: data[k] for k in ("machine", "date", "preset", "task_runner", "task_runs", "server_start_s",

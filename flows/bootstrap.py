@@ -15,11 +15,12 @@ from prefect.artifacts import create_table_artifact
 from prefect.logging import get_run_logger
 
 from bliss_core import tables
-from bliss_core.registration import BlissConfig, plan_round
+from bliss_core.config import BlissConfig
+from bliss_core.plan import plan_round
+from bliss_core.workspace import Workspace
 from flows._runtime import (artifact_key, completed_rounds, local_cluster_kwargs, make_task_runner, plain,
-                            resolve_template)
+                            prepare_flow_process, resolve_template)
 from flows.round import round_flow
-from tasks._common import open_workspace
 
 
 @flow(name="bootstrap")
@@ -31,7 +32,8 @@ def bootstrap(workspace: str, rounds: int | None = None, config: dict | None = N
     if rounds is not None:
         cfg = cfg.replace(rounds=rounds)  # validated again
     log = get_run_logger()
-    ws = open_workspace(workspace)
+    prepare_flow_process()
+    ws = Workspace.open(workspace)
     workspace = str(ws.root)
     template = resolve_template(template)
     done = completed_rounds(ws)

@@ -1,7 +1,7 @@
 """`evaluate`: score a trained round's model on the held-out eval split against its ground truth.
 
 For each eval scan with ground truth: register it, then v2v and v2p (cm) of X0 ("PCA only") and of X'
-("PCA + NJF") against the true canonical registration. Rows go to the `evaluations` table (reused when the
+("PCA + deformer", whichever the round ran) against the true canonical registration. Rows go to the `evaluations` table (reused when the
 round already evaluated them with the same model), a summary to reports/evaluation-round-NNN.md.
 """
 
@@ -15,20 +15,21 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from bliss_core import tables
 from bliss_core.errors import WorkspaceError
-from bliss_core.registration import plan_round, render_histogram_png
+from bliss_core.plan import plan_round
+from bliss_core.report import render_histogram_png
+from bliss_core.workspace import Workspace
 from flows._runtime import artifact_key, cpu_count, latest_round, plain, png_data_url
 from tasks import evaluate_scan
-from tasks._common import open_workspace
 
-FIGURES = ("v2v_pca_cm", "v2v_njf_cm", "v2p_pca_cm", "v2p_njf_cm")
+FIGURES = ("v2v_pca_cm", "v2v_deformer_cm", "v2p_pca_cm", "v2p_deformer_cm")
 
 
 @flow(name="evaluate", task_runner=ThreadPoolTaskRunner(max_workers=cpu_count()))
 def evaluate(workspace: str, round: int | None = None) -> dict:
     """Evaluate round `round` (default: the latest completed one) on the eval split; returns the means and
-    medians of v2v / v2p (cm) for PCA only and PCA + NJF, and the number of scans."""
+    medians of v2v / v2p (cm) for PCA only and PCA + deformer, and the number of scans."""
     log = get_run_logger()
-    ws = open_workspace(workspace)
+    ws = Workspace.open(workspace)
     number = latest_round(ws, round)
     truth = {p.stem for p in ws.truth_dir.glob("*.npz")}
     plan = plan_round(tables.read_table(ws.table_path("scans"), tables.SCANS),
@@ -46,13 +47,13 @@ def evaluate(workspace: str, round: int | None = None) -> dict:
         summary[f"mean_{key}"] = float(values.mean()) if len(values) else None
         summary[f"median_{key}"] = float(np.median(values)) if len(values) else None
     lines = [f"# Evaluation of round {number} on {len(ok)} held-out scans", "",
-             "| figure | PCA only | PCA + NJF |", "|---|---|---|"]
+             "| figure | PCA only | PCA + deformer |", "|---|---|---|"]
     for metric in ("v2v", "v2p"):
         for stat in ("mean", "median"):
-            a, b = summary[f"{stat}_{metric}_pca_cm"], summary[f"{stat}_{metric}_njf_cm"]
+            a, b = summary[f"{stat}_{metric}_pca_cm"], summary[f"{stat}_{metric}_deformer_cm"]
             lines.append(f"| {stat} {metric} (cm) | {a:.3f} | {b:.3f} |" if a is not None else
                          f"| {stat} {metric} (cm) | n/a | n/a |")
-    png = render_histogram_png({"PCA only": [r["v2v_pca_cm"] for r in ok], "PCA + NJF": [r["v2v_njf_cm"] for r in ok]},
+    png = render_histogram_png({"PCA only": [r["v2v_pca_cm"] for r in ok], "PCA + deformer": [r["v2v_deformer_cm"] for r in ok]},
                                xlabel="v2v (cm)", title=f"round {number}: held-out v2v error")
     ws.reports_dir.mkdir(exist_ok=True)
     (ws.reports_dir / f"evaluation-round-{number:03d}.png").write_bytes(png)
@@ -65,5 +66,5 @@ def evaluate(workspace: str, round: int | None = None) -> dict:
                           key=artifact_key(ws, "evaluation", "scans"), description="per-scan evaluation")
     if summary["mean_v2v_pca_cm"] is not None:
         log.info(f"round {number}: held-out v2v {summary['mean_v2v_pca_cm']:.2f} cm with PCA only, "
-                 f"{summary['mean_v2v_njf_cm']:.2f} cm with PCA + NJF (mean over {len(ok)} scans)")
+                 f"{summary['mean_v2v_deformer_cm']:.2f} cm with PCA + deformer (mean over {len(ok)} scans)")
     return plain(summary)

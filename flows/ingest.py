@@ -25,11 +25,10 @@ from prefect.logging import get_run_logger
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from bliss_core.errors import ConfigError
-from bliss_core.workspace import workspace_lock
+from bliss_core.workspace import Workspace, workspace_lock
 from flows._runtime import artifact_key, completed_rounds, cpu_count, plain
 from flows.bootstrap import bootstrap
 from tasks import register_scan
-from tasks._common import open_workspace
 from tasks.ingest import count_pending, ingest_inbox_files
 
 
@@ -42,7 +41,7 @@ def ingest_inbox(workspace: str, settle_seconds: float = 10.0, round_at: int = 1
     if round_at < 0 or settle_seconds < 0:
         raise ConfigError(f"round_at and settle_seconds must be >= 0, got {round_at} and {settle_seconds}")
     log = get_run_logger()
-    ws = open_workspace(workspace)
+    ws = Workspace.open(workspace)
     workspace = str(ws.root)
     with workspace_lock(ws, "ingest-flow"):
         batch = ingest_inbox_files(workspace, settle_seconds, split)
@@ -113,7 +112,7 @@ def next_round(workspace: str, config: dict | None = None, template: str | None 
     """One more BLiSS round (or the end of an interrupted one) when at least `min_new` pending scans are new;
     otherwise nothing. Returns {"ran": bool, "new": n, "bootstrap": what bootstrap returned}."""
     log = get_run_logger()
-    ws = open_workspace(workspace)
+    ws = Workspace.open(workspace)
     pending = count_pending(str(ws.root))
     if len(pending["new"]) < max(min_new, 1):
         log.info(f"{len(pending['new'])} new pending scan(s) (need {max(min_new, 1)}): no round to run")

@@ -18,11 +18,12 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from bliss_core import tables
 from bliss_core.errors import ConfigError
-from bliss_core.registration import REGISTER_OUTPUT
+from bliss_core.round_store import stored_model
+from bliss_core.tables import REGISTER_OUTPUT
+from bliss_core.workspace import Workspace
 from bliss_core.scan_io import check_options
 from flows._runtime import artifact_key, cpu_count, latest_round, plain
 from tasks import register_file
-from tasks._common import model_info, open_workspace
 
 
 def output_stems(paths) -> list[str]:
@@ -46,9 +47,9 @@ def register_scans(workspace: str, scans: list[str], out: str, round: int | None
     if not scans:
         raise ConfigError("no scan files given; pass one or more scan files to register")
     check_options(units, up_axis)
-    ws = open_workspace(workspace)
+    ws = Workspace.open(workspace)
     number = latest_round(ws, round)
-    version = model_info(ws, number)["model_version"]
+    version = stored_model(ws, number)["model_version"]
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     stems = output_stems(scans)

@@ -1,7 +1,8 @@
-"""One BLiSS round as a Prefect flow (paper Algorithm 1, DESIGN.md section 1 steps 1-4).
+"""One BLiSS round as a Prefect flow: the steps of `bliss_core.round.run_round` (paper Algorithm 1, read it
+there), each per-scan step mapped as a task over the scans.
 
 1. B_PCA = PCA(R_PCA)                                    rebuild_pca
-2. for (X, S_X) in R_DEFORM: X0 = g(S_X); train f        prepare_pair (per scan), retrain_njf
+2. for (X, S_X) in R_DEFORM: X0 = g(S_X); train f        prepare_pair (per scan), retrain_deformer
 3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)     register_scan -> score_scan (per scan)
    (and, where ground truth exists, the eval split)      evaluate_scan (per scan)
 4. th = min(D) + std(D) (capped); accept D < th          compute_threshold, prune_scan (per scan)
@@ -9,12 +10,12 @@
 
 Per-scan tasks run on the flow's task runner (a bounded thread pool by default). Every result is keyed by
 the scan's sha256 and the round's model version, so a rerun of an interrupted round redoes only what is
-missing and ends with the same tables.
+missing and ends with the same tables. The process's runtime setup (server priority, log filter) is the
+caller's (`flows._runtime.prepare_flow_process`, once per process: bootstrap does it).
 """
 
 from __future__ import annotations
 
-import math
 import time
 
 from prefect import flow, unmapped
@@ -24,13 +25,13 @@ from prefect.logging import get_run_logger
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from bliss_core import tables
+from bliss_core.config import BlissConfig
 from bliss_core.errors import BlissError
-from bliss_core.registration import EVALUATIONS, BlissConfig, render_histogram_png
-from flows._runtime import (Progress, artifact_key, cpu_count, plain, png_data_url, quiet_task_completions,
-                            resolve_template, yield_embedded_server_cpu)
+from bliss_core.report import write_round_report
+from bliss_core.workspace import Workspace
+from flows._runtime import Progress, artifact_key, cpu_count, plain, png_data_url, resolve_template
 from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
-                   register_scan, retrain_njf, score_scan, start_round)
-from tasks._common import open_workspace
+                   register_scan, retrain_deformer, score_scan, start_round)
 
 
 class RoundFailed(BlissError, RuntimeError):
@@ -46,31 +47,25 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     """
     t_start = time.perf_counter()
     cfg = BlissConfig.coerce(config)  # bad settings fail here, before any work
-    yield_embedded_server_cpu()
-    quiet_task_completions()
     log = get_run_logger()
-    ws = open_workspace(workspace)
+    ws = Workspace.open(workspace)
     workspace = str(ws.root)
     plan = start_round(workspace, number, cfg.to_dict(), resolve_template(template))
     timings = {}
 
-    # 1. the shape space
-    t = time.perf_counter()
+    t = time.perf_counter()  # 1. the shape space
     rebuild_pca(workspace, number, plan["r_pca"])
     timings["pca"] = time.perf_counter() - t
 
-    # 2. the deformation model, trained on R_DEFORM
-    t = time.perf_counter()
+    t = time.perf_counter()  # 2. the deformation model, trained on R_DEFORM
     pairs = []
-    if cfg.trains_njf:
+    if cfg.trains:
         log.info(f"round {number}: fitting the shape space to the {len(plan['r_deform'])} training scans")
-        futures = prepare_pair.map(unmapped(workspace), unmapped(number), plan["r_deform"])
-        pairs = _results(futures)
-    model = retrain_njf(workspace, number, pairs)
+        pairs = _results(prepare_pair.map(unmapped(workspace), unmapped(number), plan["r_deform"]))
+    model = retrain_deformer(workspace, number, pairs)
     timings["deform"] = time.perf_counter() - t
 
-    # 3. register every pending scan (and the eval split), scoring each as soon as it is registered
-    t = time.perf_counter()
+    t = time.perf_counter()  # 3. register every pending scan (and the eval split), scoring each when registered
     evals = plan["eval"] if cfg.evaluate_rounds else []
     log.info(f"round {number}: registering {len(plan['pending'])} scans with model {model['model_version']}"
              + (f", and {len(evals)} held-out scans for evaluation" if evals else ""))
@@ -86,18 +81,14 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
             crashed.append(_describe(future))
         progress.step()
     scores, more = _collect(scored)
-    eval_rows, more_eval = _collect(evaluated)
+    _, more_eval = _collect(evaluated)
     crashed = sorted(set(crashed + more + more_eval))
     timings["register"] = time.perf_counter() - t
     if crashed:
         raise RoundFailed(f"round {number}: {len(crashed)} per-scan task(s) crashed, the round is left incomplete "
                           f"(rerun to retry them; finished scans are kept): {crashed[:3]}")
-    failed = [s["scan_id"] for s in scores if s["status"] != "ok"]
-    if failed:
-        log.warning(f"round {number}: {len(failed)} scan(s) could not be registered and stay pending: {failed[:10]}")
 
-    # 4. threshold, prune, commit
-    scores.sort(key=lambda s: s["scan_id"])
+    scores.sort(key=lambda s: s["scan_id"])  # 4. threshold, prune, commit
     th = compute_threshold(scores, cfg.threshold_ceiling_mm)
     decisions = _results(prune_scan.map(scores, unmapped(th["threshold_mm"])))
     timings["total"] = time.perf_counter() - t_start
@@ -130,7 +121,7 @@ def _collect(futures) -> tuple[list, list[str]]:
 
 def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: dict):
     """The round's artifacts (figures table, rounds table, markdown summary with histograms) and its report."""
-    body, images = write_round_report(ws, number, row, th, scores, model)
+    body, images = write_round_report(ws, number, row, th, scores, model["model_version"])
     figures = [
         ("R_PCA size (registrations in the shape space)", row["n_pca"]),
         ("R_DEFORM size (training pairs of the deformation model)", row["n_deform"]),
@@ -142,7 +133,7 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: di
         ("threshold capped by the ceiling", th["capped"]),
         ("scans accepted into R_PCA", row["n_accepted"]),
         ("held-out v2v, PCA only (cm)", row["v2v_pca_cm"]),
-        ("held-out v2v, PCA + NJF (cm)", row["v2v_njf_cm"]),
+        ("held-out v2v, PCA + deformer (cm)", row["v2v_deformer_cm"]),
         ("seconds: shape space", row["seconds_pca"]),
         ("seconds: deformation model (pairs + training)", row["seconds_deform"]),
         ("seconds: registering and scoring", row["seconds_register"]),
@@ -158,45 +149,3 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: di
     create_markdown_artifact(
         markdown=body + "\n" + "\n\n".join(f"![{name}]({png_data_url(png)})" for name, png in images),
         key=artifact_key(ws, "round", number, "summary"), description=f"BLiSS round {number} of {ws.root}")
-
-
-def write_round_report(ws, number: int, row: dict, th: dict, scores: list[dict], model: dict):
-    """reports/round-NNN.md and its histograms (PNG); returns (markdown body, [(name, png bytes)])."""
-    evals = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
-    evals = evals[(evals["round"] == number) & (evals["model_version"] == model["model_version"])]
-    images = []
-    if len(evals):
-        png = render_histogram_png({"PCA only": evals["v2v_pca_cm"], "PCA + NJF": evals["v2v_njf_cm"]},
-                                   xlabel="v2v (cm)", title=f"round {number}: held-out v2v error")
-        (ws.reports_dir / f"round-{number:03d}-v2v.png").write_bytes(png)
-        images.append(("held-out v2v", png))
-    chamfers = [s["chamfer_mm"] for s in scores]
-    png = render_histogram_png({"candidates": chamfers}, xlabel="Chamfer to the scan (mm)",
-                               title=f"round {number}: scores of the pending scans", vline=th["threshold_mm"],
-                               vline_label=f"threshold {th['threshold_mm']:.2f} mm")
-    (ws.reports_dir / f"round-{number:03d}-scores.png").write_bytes(png)
-    images.append(("scores and threshold", png))
-
-    def fmt(v, unit):
-        return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f} {unit}"
-
-    cap = f" (capped at the ceiling of {th['ceiling_mm']:g} mm)" if th.get("capped") else ""
-    lines = [
-        f"# BLiSS round {number}",
-        "",
-        f"- shape space built from **{row['n_pca']}** registrations; deformation model from {row['n_deform']} pairs",
-        f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
-        f"- threshold: **{fmt(th['threshold_mm'], 'mm')}** = best {fmt(th['min_mm'], 'mm')} + spread "
-        f"{fmt(th['std_mm'], 'mm')}{cap}",
-        f"- held-out v2v: PCA only {fmt(row['v2v_pca_cm'], 'cm')}, PCA + NJF {fmt(row['v2v_njf_cm'], 'cm')}"
-        + (f" over {len(evals)} scans" if len(evals) else ""),
-        f"- model version `{model['model_version']}`",
-        f"- seconds: PCA {row['seconds_pca']:.1f}, deformation {row['seconds_deform']:.1f}, registering "
-        f"{row['seconds_register']:.1f}, total {row['seconds_total']:.1f}",
-        "",
-    ]
-    body = "\n".join(lines)
-    files = "\n".join(f"![{name}](round-{number:03d}-{'v2v' if 'v2v' in name else 'scores'}.png)"
-                      for name, _ in images)
-    (ws.reports_dir / f"round-{number:03d}.md").write_text(body + "\n" + files + "\n")
-    return body, images

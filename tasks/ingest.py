@@ -4,17 +4,14 @@ wait for a round. Both take a workspace path and return small records."""
 from __future__ import annotations
 
 from prefect import task
-from prefect.cache_policies import NO_CACHE
 
 from bliss_core import tables
-from bliss_core.registration import plan_round
+from bliss_core.plan import plan_round
 from bliss_core.workspace import ingest_files, ready_inbox_files, return_orphans
-from tasks._common import logger, open_workspace, read
-
-_NO_CACHE = dict(cache_policy=NO_CACHE, persist_result=False)  # the scans table is the record
+from tasks._common import NO_CACHE_OPTIONS, logger, open_workspace, read
 
 
-@task(name="ingest_inbox_files", task_run_name="ingest-inbox-files", **_NO_CACHE)
+@task(name="ingest_inbox_files", task_run_name="ingest-inbox-files", **NO_CACHE_OPTIONS)
 def ingest_inbox_files(workspace: str, settle_seconds: float, split: str = "unregistered") -> dict:
     """Validate every complete inbox file and move it into scans/ (or quarantine/ with its reason), one
     `scans` row each; files still being written stay in the inbox for a later run. Stored files without a row
@@ -39,7 +36,7 @@ def ingest_inbox_files(workspace: str, settle_seconds: float, split: str = "unre
     return dict(records=records, waiting=[p.name for p in waiting])
 
 
-@task(name="count_pending", task_run_name="count-pending", **_NO_CACHE)
+@task(name="count_pending", task_run_name="count-pending", **NO_CACHE_OPTIONS)
 def count_pending(workspace: str) -> dict:
     """The scans the next round would register (`pending`), and among them the `new` ones: those no round
     has scored yet (a scan that a round scored and did not accept stays pending, but is not new).

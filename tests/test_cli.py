@@ -1,5 +1,6 @@
 """The `bliss` command as a user runs it (a real subprocess, real files)."""
 
+import os
 import subprocess
 import sys
 
@@ -11,16 +12,44 @@ from tests.conftest import PROJECT
 BLISS = [sys.executable, str(PROJECT / "bliss_cli.py")]
 
 
-def run(*args, check=True):
-    return subprocess.run([*BLISS, *map(str, args)], capture_output=True, text=True, check=check)
+def run(*args, check=True, env_columns=None):
+    env = None if env_columns is None else {**os.environ, "COLUMNS": str(env_columns)}
+    return subprocess.run([*BLISS, *map(str, args)], capture_output=True, text=True, check=check, env=env)
 
 
-def test_help_explains_every_command():
-    out = run("--help").stdout
-    for command in ("template", "init", "synth", "ingest", "scans"):
-        assert command in out
+COMMANDS = ("template", "init", "synth", "ingest", "scans", "bootstrap", "run", "register", "evaluate", "demo",
+            "status", "benchmark", "inbox", "serve", "server")
+
+
+def _command_lines(help_text: str) -> dict[str, str]:
+    """{command: its one-line help} from the COMMAND list of `bliss --help`."""
+    lines = {}
+    for line in help_text.splitlines():
+        words = line.split(maxsplit=1)
+        if line.startswith("    ") and not line.startswith("     ") and words:
+            lines[words[0]] = words[1] if len(words) > 1 else ""
+    return lines
+
+
+def test_help_lists_every_command_by_name_with_one_line_each():
+    listed = _command_lines(run("--help", env_columns=80).stdout)
+    assert sorted(listed) == sorted(COMMANDS)
+    assert all(listed[c] for c in COMMANDS), listed  # the help on the command's own line
+
+
+def test_each_command_has_its_own_help():
+    from bliss_cli import build_parser
+
+    parser = build_parser()
+    for command in COMMANDS:
+        args = ["template", "build"] if command == "template" else [command]
+        try:
+            parser.parse_args([*args, "--help"])
+        except SystemExit as exc:
+            assert exc.code == 0, command
     assert "--preset" in run("synth", "--help").stdout
     assert "from_anny" in run("template", "export", "--help").stdout
+    assert "--deformer" in run("bootstrap", "--help").stdout
 
 
 def test_template_export_keeps_vertex_order(template, tmp_path):

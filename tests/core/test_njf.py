@@ -400,15 +400,6 @@ def test_save_checks_config(trained, tmp_path):
         njf.save_checkpoint(model, tiny_config(width=64), tmp_path / "x.safetensors")
 
 
-def test_pairs_with_a_failed_fit_are_not_used_for_training():
-    from bliss_core.registration import BlissConfig, njf_pair_usable
-
-    cfg = BlissConfig()
-    ceiling = cfg.fit.max_fit_chamfer_mm
-    assert njf_pair_usable(0.4 * ceiling, cfg) and njf_pair_usable(ceiling, cfg)
-    assert not njf_pair_usable(1.9 * ceiling, cfg) and not njf_pair_usable(float("nan"), cfg)
-
-
 # ---- the pose correction (ridge regression from the fitted pose to X - X0) ----------------------------------
 
 def test_pose_correction_recovers_a_linear_relation():

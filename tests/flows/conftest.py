@@ -57,11 +57,9 @@ def read_tables(ws, names=("scores", "candidates", "registrations", "rounds", "e
     """The workspace's tables as DataFrames sorted by their keys, timing columns dropped, list columns as
     tuples (so that DataFrame.equals compares them exactly)."""
     from bliss_core import tables
-    from bliss_core.registration import EVALUATIONS
-
     out = {}
     for name in names:
-        df = tables.read_table(ws / "tables" / f"{name}.parquet", EVALUATIONS if name == "evaluations" else name)
+        df = tables.read_table(ws / "tables" / f"{name}.parquet", name)
         df = df.drop(columns=[c for c in TIMING_COLUMNS if c in df.columns])
         for col in ("verts", "pose", "betas"):
             if col in df.columns:

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from bliss_core.errors import ConfigError
-from bliss_core.registration import read_json
+from bliss_core.round_store import read_json
 
 pytestmark = pytest.mark.usefixtures("prefect_harness")
 
@@ -64,14 +64,14 @@ def test_baseline_arms_train_no_njf_and_record_their_deformer(benchmarked):
     arms = ws / "reports" / "benchmark" / "arms"
     for name, deformer in (("baseline_displacement", "displacement"), ("baseline_edge", "edge")):
         info = read_json(arms / name / "rounds" / "001" / "round.json")
-        assert info["config"]["deformer"] == deformer and info["config"]["use_njf"] is True
+        assert info["config"]["deformer"] == deformer
         assert not (arms / name / "rounds" / "001" / "njf.safetensors").exists()
         assert read_json(arms / name / "rounds" / "001" / "model.json")["njf_version"] is None
     assert (arms / "pca_njf" / "rounds" / "001" / "njf.safetensors").is_file()
     # the baselines move X' off X0: their eval X' differs from the PCA fit
     evals = pd.read_parquet(ws / "reports" / "benchmark" / "evaluations.parquet")
     base = evals[evals["arm"] == "baseline_edge"]
-    assert (base["v2v_njf_cm"] != base["v2v_pca_cm"]).all()
+    assert (base["v2v_deformer_cm"] != base["v2v_pca_cm"]).all()
 
 
 def test_peer_speed_diversity_and_targets_have_numbers(benchmarked):
@@ -126,12 +126,3 @@ def test_bad_requests_are_refused(benchmarked):
         benchmark(str(ws), scale="huge")
 
 
-def test_the_deformer_setting_is_validated_and_keyed():
-    from bliss_core.registration import BlissConfig
-
-    with pytest.raises(ConfigError, match="deformer must be one of"):
-        BlissConfig(deformer="cpd")
-    njf, edge = BlissConfig(), BlissConfig(deformer="edge")
-    assert njf.trains_njf and not edge.trains_njf and not BlissConfig(use_njf=False).trains_njf
-    assert len({njf.digest(), edge.digest(), BlissConfig(deformer="displacement").digest()}) == 3
-    assert BlissConfig.from_dict(edge.to_dict()) == edge

@@ -11,7 +11,8 @@ import pytest
 
 from bliss_core import tables
 from bliss_core.errors import ConfigError
-from bliss_core.registration import REGISTER_OUTPUT, RoundPaths, read_json
+from bliss_core.round_store import RoundPaths, read_json
+from bliss_core.tables import REGISTER_OUTPUT
 from tests.conftest import PROJECT
 from tests.flows.conftest import TEST_CONFIG, assert_same_tables, copy_workspace, read_tables
 
@@ -36,7 +37,7 @@ def test_bootstrap_grows_the_shape_space_and_fills_every_table(bootstrapped, tin
     assert first.n_pca == 12 and first.n_deform == 4 and first.n_pending == 6 and first.n_accepted >= 1
     assert rounds.loc[2].n_pca == 12 + first.n_accepted  # R_PCA grows by what round 1 accepted
     assert rounds.loc[2].n_pending == 6 - first.n_accepted
-    assert (rounds.threshold_mm <= 20.0).all() and rounds.v2v_pca_cm.notna().all() and rounds.v2v_njf_cm.notna().all()
+    assert (rounds.threshold_mm <= 20.0).all() and rounds.v2v_pca_cm.notna().all() and rounds.v2v_deformer_cm.notna().all()
 
     scores = t["scores"]
     assert (scores["round"] == 1).sum() == 6
@@ -176,8 +177,8 @@ def test_evaluate_reports_pca_only_and_pca_plus_njf(bootstrapped, tmp_path):
     rounds = tables.read_table(ws / "tables" / "rounds.parquet", "rounds").set_index("round")
     assert summary["round"] == 2 and summary["n_scans"] == 4
     assert summary["mean_v2v_pca_cm"] == pytest.approx(rounds.loc[2, "v2v_pca_cm"])
-    assert summary["mean_v2v_njf_cm"] == pytest.approx(rounds.loc[2, "v2v_njf_cm"])
-    assert 0 < summary["mean_v2p_njf_cm"] < summary["mean_v2v_njf_cm"]
+    assert summary["mean_v2v_deformer_cm"] == pytest.approx(rounds.loc[2, "v2v_deformer_cm"])
+    assert 0 < summary["mean_v2p_deformer_cm"] < summary["mean_v2v_deformer_cm"]
     assert (ws / "reports" / "evaluation-round-002.md").is_file()
 
 

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from bliss_core import tables
-from bliss_core.registration import RoundPaths, load_candidate, plan_round, read_json
+from bliss_core.plan import plan_round
+from bliss_core.round_store import RoundPaths, load_candidate, read_json
 from bliss_core.workspace import Workspace, workspace_lock
 from tests.conftest import PROJECT
 from tests.ops.browser import Browser, chromium_path

@@ -22,7 +22,7 @@ def copy_workspace(src, dst):
 
 @pytest.fixture(scope="session")
 def template_file(template):  # `template` builds it on first use
-    from bliss_core.registration import default_data_root
+    from bliss_core.config import data_root
     from bliss_core.template_build import template_path
 
-    return str(template_path(default_data_root()))
+    return str(template_path(data_root()))

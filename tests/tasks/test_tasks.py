@@ -8,12 +8,14 @@ import trimesh
 
 from bliss_core import tables
 from bliss_core.errors import ConfigError
-from bliss_core.registration import EVALUATIONS, REGISTER_OUTPUT, BlissConfig, RoundPaths, load_candidate
+from bliss_core.config import BlissConfig
+from bliss_core.round_store import RoundPaths, load_candidate
+from bliss_core.tables import EVALUATIONS, REGISTER_OUTPUT
 from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
-                   register_file, register_scan, retrain_njf, score_scan, start_round)
+                   register_file, register_scan, retrain_deformer, score_scan, start_round)
 from tests.tasks.conftest import SMALL_NJF, copy_workspace
 
-PCA_ONLY = BlissConfig(k=8, use_njf=False, max_workers=1).to_dict()
+PCA_ONLY = BlissConfig(k=8, deformer="none", max_workers=1).to_dict()
 
 
 def _table(ws, name, schema=None):
@@ -28,7 +30,7 @@ def pca_round(tiny_workspace, tmp_path_factory, template_file):
     plan = start_round.fn(str(ws), 1, PCA_ONLY, template_file)
     plan["pending"] = plan["pending"][:2]  # keep the test short: two scans are enough
     pca = rebuild_pca.fn(str(ws), 1, plan["r_pca"])
-    model = retrain_njf.fn(str(ws), 1, [])
+    model = retrain_deformer.fn(str(ws), 1, [])
     regs = [register_scan.fn(str(ws), 1, s) for s in plan["pending"]]
     scores = [score_scan.fn(str(ws), 1, r) for r in regs]
     th = compute_threshold.fn(scores, 20.0)
@@ -59,7 +61,7 @@ def test_start_round_needs_deformation_pairs_for_njf(tiny_workspace, tmp_path, t
     deform = set(scans.scan_id[scans.split == "registered_deform"])
     tables.write_table("registrations", regs[~regs.scan_id.isin(deform)], ws / "tables" / "registrations.parquet")
     with pytest.raises(ConfigError, match="registered_deform"):
-        start_round.fn(str(ws), 1, dict(PCA_ONLY, use_njf=True), template_file)
+        start_round.fn(str(ws), 1, dict(PCA_ONLY, deformer="njf"), template_file)
 
 
 def test_rebuild_pca_saves_a_versioned_space_and_reuses_it(pca_round):
@@ -146,7 +148,7 @@ def test_commit_is_idempotent(pca_round):
 def test_evaluate_scan_compares_with_the_truth(pca_round):
     ws = pca_round["ws"]
     row = evaluate_scan.fn(str(ws), 1, pca_round["plan"]["eval"][0])
-    assert row["status"] == "ok" and 0 < row["v2v_pca_cm"] < 20 and row["v2v_njf_cm"] == row["v2v_pca_cm"]
+    assert row["status"] == "ok" and 0 < row["v2v_pca_cm"] < 20 and row["v2v_deformer_cm"] == row["v2v_pca_cm"]
     assert 0 < row["v2p_pca_cm"] <= row["v2v_pca_cm"]
     assert len(tables.read_table(ws / "tables" / "evaluations.parquet", EVALUATIONS)) == 1
     assert evaluate_scan.fn(str(ws), 1, pca_round["plan"]["eval"][0])["reused"]
@@ -168,7 +170,7 @@ def test_register_file_writes_meshes_in_template_order_and_reports_bad_files(pca
     tables.to_arrow(REGISTER_OUTPUT, [row, row_bad])  # both rows fit the output schema
 
 
-def test_prepare_pair_and_retrain_njf(tiny_workspace, tmp_path, template_file):
+def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_file):
     ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
     cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF)).to_dict()
     plan = start_round.fn(str(ws), 1, cfg, template_file)
@@ -176,10 +178,10 @@ def test_prepare_pair_and_retrain_njf(tiny_workspace, tmp_path, template_file):
     pairs = [prepare_pair.fn(str(ws), 1, s) for s in plan["r_deform"][:2]]
     assert all(p["status"] == "ok" and not p["reused"] for p in pairs)
     assert prepare_pair.fn(str(ws), 1, plan["r_deform"][0])["reused"]
-    model = retrain_njf.fn(str(ws), 1, pairs)
+    model = retrain_deformer.fn(str(ws), 1, pairs)
     assert model["njf_version"] and not model["reused"] and (ws / "rounds" / "001" / "njf.safetensors").is_file()
     assert model["model_version"].startswith("pca-") and "njf-none" not in model["model_version"]
-    again = retrain_njf.fn(str(ws), 1, pairs)
+    again = retrain_deformer.fn(str(ws), 1, pairs)
     assert again["reused"] and again["model_version"] == model["model_version"]
     reg = register_scan.fn(str(ws), 1, plan["pending"][0])
     _, arrays = load_candidate(reg["path"])

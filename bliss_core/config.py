@@ -1,0 +1,195 @@
+"""The settings of a BLiSS run (`BlissConfig`) and where the project's data lives (`data_root`).
+
+One `BlissConfig` holds every setting of a run; it is validated on construction (ConfigError) and recorded
+with every round (rounds/<n>/round.json). Its `digest()` covers the settings that change results (not the
+number of rounds, workers or threads), so results are keyed by it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from bliss_core.checks import is_int, is_number
+from bliss_core.errors import ConfigError
+from bliss_core.fit import FitConfig
+from bliss_core.njf import NJFConfig
+
+__all__ = ["BlissConfig", "DEFORMERS", "RUN_CONTROL_FIELDS", "TASK_RUNNERS", "data_root"]
+
+RUN_CONTROL_FIELDS = ("rounds", "max_workers", "torch_threads", "task_runner", "dask_address")
+"""BlissConfig fields that change how a run executes, not what it computes (left out of the digest)."""
+TASK_RUNNERS = ("threads", "processes", "dask")
+DEFORMERS = ("none", "njf", "displacement", "edge")
+"""The deformation model f of a round (`deformers.make_deformer`): "none" (PCA only, X' = X0), "njf"
+(Neural Jacobian Fields, trained each round), or a non-rigid baseline of the paper, "displacement"
+(BASELINE 1) or "edge" (BASELINE 2)."""
+
+
+def data_root() -> Path:
+    """Where templates and caches live: $BLISS_DATA_DIR, or the project's data/ folder."""
+    return Path(os.environ.get("BLISS_DATA_DIR", Path(__file__).resolve().parents[1] / "data"))
+
+
+@dataclass(frozen=True)
+class BlissConfig:
+    """Every setting of a BLiSS run. Validated on construction (ConfigError); JSON round trip with
+    `to_dict` / `from_dict` (which also reads the settings of older versions); `digest()` keys what the
+    settings compute."""
+
+    k: int = 11
+    """Number of PCA components of the shape space B_PCA (the paper: 11). Needs k + 1 registrations."""
+    fit: FitConfig = field(default_factory=FitConfig)
+    """Settings of the projection g(S) (pose + shape fit)."""
+    njf: NJFConfig = field(default_factory=NJFConfig)
+    """Settings of the deformation network f and its training (used when deformer is "njf")."""
+    deformer: str = "njf"
+    """The deformation model f, one of DEFORMERS: "none" (PCA only: X' = X0, nothing trained), "njf" (trained
+    each round on R_DEFORM), "displacement" or "edge" (`baselines.register_nonrigid` with its default settings;
+    nothing trained)."""
+    threshold_ceiling_mm: float = 20.0
+    """Absolute cap of the acceptance threshold (Chamfer, mm): th = min(min(D) + std(D), ceiling)."""
+    chamfer_trim_fraction: float = 0.0
+    """Share of the scan points farthest from the registration left out of the score (outliers), [0, 1)."""
+    njf_warm_start: bool = False
+    """Start each round's NJF training from the previous round's weights (the paper re-initializes)."""
+    evaluate_rounds: bool = True
+    """Register the eval split every round and record v2v against the ground truth, where it exists."""
+    rounds: int = 3
+    """Number of rounds a bootstrap runs to (the workspace's total)."""
+    max_workers: int = 0
+    """Scans registered in parallel (0: one per CPU core)."""
+    torch_threads: int = 1
+    """torch / BLAS / KD-tree threads per worker (1 keeps workers x threads within the cores)."""
+    task_runner: str = "threads"
+    """"threads" (a bounded thread pool), "processes" (Prefect's process pool: the fit is Python-heavy and holds
+    the GIL, so threads barely overlap; processes use every core) or "dask" (prefect-dask: a LocalCluster of
+    processes, or the scheduler at `dask_address`)."""
+    dask_address: str | None = None
+    """Address of an existing Dask scheduler (tcp://host:8786); None starts a LocalCluster."""
+
+    def __post_init__(self):
+        if not is_int(self.k) or self.k < 1:
+            raise ConfigError(f"k (PCA components) must be a positive integer, got {self.k!r}")
+        if not isinstance(self.fit, FitConfig):
+            raise ConfigError(f"fit must be a FitConfig, got {type(self.fit).__name__}")
+        if not isinstance(self.njf, NJFConfig):
+            raise ConfigError(f"njf must be an NJFConfig, got {type(self.njf).__name__}")
+        for name in ("njf_warm_start", "evaluate_rounds"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.deformer not in DEFORMERS:
+            raise ConfigError(f"deformer must be one of {DEFORMERS}, got {self.deformer!r}")
+        if not is_number(self.threshold_ceiling_mm) or self.threshold_ceiling_mm <= 0:
+            raise ConfigError(f"threshold_ceiling_mm must be a positive number of millimetres, got "
+                              f"{self.threshold_ceiling_mm!r}")
+        if not is_number(self.chamfer_trim_fraction) or not 0 <= self.chamfer_trim_fraction < 1:
+            raise ConfigError(f"chamfer_trim_fraction must be in [0, 1), got {self.chamfer_trim_fraction!r}")
+        if not is_int(self.rounds) or self.rounds < 1:
+            raise ConfigError(f"rounds must be a positive integer, got {self.rounds!r}")
+        if not is_int(self.max_workers) or self.max_workers < 0:
+            raise ConfigError(f"max_workers must be a non-negative integer (0: one per core), got {self.max_workers!r}")
+        if not is_int(self.torch_threads) or self.torch_threads < 1:
+            raise ConfigError(f"torch_threads must be a positive integer, got {self.torch_threads!r}")
+        if self.task_runner not in TASK_RUNNERS:
+            raise ConfigError(f"task_runner must be one of {TASK_RUNNERS}, got {self.task_runner!r}")
+        if self.dask_address is not None and (not isinstance(self.dask_address, str) or not self.dask_address):
+            raise ConfigError(f"dask_address must be a scheduler address such as 'tcp://host:8786' or null, "
+                              f"got {self.dask_address!r}")
+
+    @property
+    def trains(self) -> bool:
+        """True when a round trains its deformer (only NJF does)."""
+        return self.deformer == "njf"
+
+    @property
+    def workers(self) -> int:
+        """Resolved number of parallel workers (max_workers, or the CPU cores)."""
+        return self.max_workers or max(1, os.cpu_count() or 1)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (nested dicts for fit and njf)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None) -> "BlissConfig":
+        """A config from a (possibly partial) dict; unknown keys or bad values raise ConfigError. The settings
+        of older versions load too: `use_njf` false means deformer "none" (true: the `deformer` given)."""
+        data = _upgrade(dict(data or {}))
+        _check_keys("config", data, cls)
+        for name, sub in (("fit", FitConfig), ("njf", NJFConfig)):
+            value = data.get(name)
+            if isinstance(value, Mapping):
+                value = dict(value)
+                _check_keys(name, value, sub)
+                if "trust_radius" in value and isinstance(value["trust_radius"], list):
+                    value["trust_radius"] = tuple(value["trust_radius"])
+                try:
+                    data[name] = sub(**value)
+                except ConfigError:
+                    raise
+                except (TypeError, ValueError) as exc:
+                    raise ConfigError(f"invalid {name} settings {value}: {exc}") from None
+        try:
+            return cls(**data)
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"invalid configuration: {exc}") from None
+
+    @classmethod
+    def coerce(cls, config) -> "BlissConfig":
+        """None (defaults), a dict, a JSON string or a BlissConfig -> BlissConfig."""
+        if isinstance(config, cls):
+            return config
+        if config is None:
+            return cls()
+        if isinstance(config, str):
+            try:
+                config = json.loads(config)
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"configuration is not valid JSON: {exc}") from None
+        if not isinstance(config, Mapping):
+            raise ConfigError(f"configuration must be a mapping of settings, got {type(config).__name__}")
+        return cls.from_dict(config)
+
+    def replace(self, **changes) -> "BlissConfig":
+        return dataclasses.replace(self, **changes)
+
+    def digest(self) -> str:
+        """16 hex digits of the sha256 of the settings that change results (run control left out). It hashes
+        the settings as versions before the single `deformer` setting wrote them (use_njf, and deformer only
+        when not "njf"), so the digests of existing workspaces stay valid."""
+        data = {k: v for k, v in self.to_dict().items() if k not in RUN_CONTROL_FIELDS}
+        data["njf"].pop("threads", None)  # speed only
+        data["njf"].pop("device", None)
+        data["use_njf"] = data["deformer"] != "none"
+        if data["deformer"] in ("none", "njf"):
+            del data["deformer"]
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _upgrade(data: dict) -> dict:
+    """Settings written before `deformer` named every choice: use_njf false -> deformer "none"."""
+    if "use_njf" in data:
+        use = data.pop("use_njf")
+        if not isinstance(use, bool):
+            raise ConfigError(f"use_njf must be true or false, got {use!r} (it is now deformer: one of {DEFORMERS})")
+        if not use:
+            data["deformer"] = "none"
+    return data
+
+
+def _check_keys(what: str, data: Mapping, cls) -> None:
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown {what} setting(s) {unknown}; known: {sorted(names)}")

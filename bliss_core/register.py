@@ -1,0 +1,95 @@
+"""The per-scan path of a round (paper Algorithm 1, lines 14-20): register scan points with a round's model.
+
+`register_points` runs the stages in order, each a call with a clear seam:
+
+1. g: projection of the scan on the shape space, (betas, theta) (`fit.project_scan`), X0 = mean + B betas;
+2. f: the round's deformer, X' = f(X0, theta, S) (`deformers`; X' = X0 for PCA only);
+3. pose: X' posed with its pose (LBS, joints regressed from X'), in the scan's pipeline frame, unless the
+   deformer posed it itself;
+then, by the caller, 4. score: D(S) = two-sided Chamfer of the posed X' to the scan (`score_registration`, mm).
+
+`deform_pair` prepares a training pair of f (X0 and the un-posed scan) with the same g.
+
+Dimension letters: V vertices, P scan points, J joints, K components.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bliss_core import skinning
+from bliss_core.chamfer import ScanIndex, chamfer
+from bliss_core.deformers import unpose_scan
+from bliss_core.fit import FitModel, project_scan
+from bliss_core.models import RoundModel
+from bliss_core.template import Template
+
+__all__ = ["ScanRegistration", "deform_pair", "evaluate_registration", "pose_registration", "register_points",
+           "score_registration"]
+
+
+@dataclass(frozen=True, eq=False)
+class ScanRegistration:
+    """One scan registered by a round's model. Arrays in metres; the posed ones in the pipeline frame."""
+
+    betas: np.ndarray  # (K,) whitened
+    pose: np.ndarray  # (J*3 + 3,) the registration's pose: LBS(X', pose) overlays the scan
+    fit_pose: np.ndarray  # (J*3 + 3,) g's pose, for X0: the same but for the root translation (f's shift)
+    x0: np.ndarray  # (V, 3) canonical PCA fit
+    verts: np.ndarray  # (V, 3) canonical registration X' (X0 without a deformation model)
+    posed: np.ndarray  # (V, 3) X' posed with `pose`
+    fit_chamfer_mm: float  # posed X0 vs the scan
+    converged: bool  # whether g converged
+    message: str  # g's note on its convergence
+    seconds_fit: float  # time of g
+    seconds_deform: float  # time of f and posing
+
+
+def pose_registration(template: Template, verts: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(V, 3) canonical vertices posed with `pose` (J*3 + 3) by LBS, joints regressed from `verts`."""
+    return skinning.pose_verts(verts, pose, template.weights, template.joint_regressor, template.parents)
+
+
+def register_points(model: RoundModel, points) -> ScanRegistration:
+    """Register scan points (P, 3; pipeline frame: metres, z up, floor z=0) with a round's model: g, then f,
+    then posing (module doc, stages 1-3). Raises ScanError for unusable points."""
+    t0 = time.perf_counter()
+    points = np.asarray(points, dtype=np.float64)
+    fit = project_scan(model.fit_model, points)  # 1. g
+    t1 = time.perf_counter()
+    fit_pose = np.asarray(fit.pose, dtype=np.float64)
+    deformed = model.deformer.deform(model.template, fit.x0, fit_pose, points)  # 2. f
+    posed = deformed.posed  # 3. pose
+    if posed is None:
+        posed = pose_registration(model.template, deformed.verts, deformed.pose)
+    return ScanRegistration(betas=np.asarray(fit.betas), pose=deformed.pose, fit_pose=fit_pose,
+                            x0=np.asarray(fit.x0), verts=np.asarray(deformed.verts), posed=posed,
+                            fit_chamfer_mm=float(fit.fit_chamfer_mm), converged=bool(fit.converged),
+                            message=fit.message, seconds_fit=t1 - t0, seconds_deform=time.perf_counter() - t1)
+
+
+def score_registration(posed, points, *, trim_fraction: float = 0.0, threads: int | None = None) -> float:
+    """D(S): two-sided Chamfer (mm) of a posed registration (V, 3) to the scan points (P, 3), both metres;
+    `trim_fraction` in [0, 1) of the scan points farthest from the registration left out."""
+    return float(chamfer(posed, ScanIndex(points), trim_fraction=trim_fraction, threads=threads).chamfer_mm)
+
+
+def deform_pair(fit_model: FitModel, points) -> tuple[np.ndarray, np.ndarray, Any]:
+    """Inputs of a training pair of f for scan points (P, 3): (X0 (V, 3), the un-posed scan (P, 3), the fit)."""
+    fit = project_scan(fit_model, points)
+    canonical = unpose_scan(fit_model.template, np.asarray(points, np.float64), fit.x0, fit.pose)
+    return fit.x0, canonical, fit
+
+
+def evaluate_registration(x0, verts, truth, faces) -> dict[str, float]:
+    """v2v and v2p (cm) of the PCA fit X0 and the registration X' (both (V, 3) canonical) against the true
+    canonical registration (V, 3) with the template's faces (F, 3); keys v2v_pca_cm, v2v_deformer_cm,
+    v2p_pca_cm, v2p_deformer_cm ("deformer": X' of whichever deformer the round ran)."""
+    from bliss_core.metrics import v2p_cm, v2v_cm
+
+    return dict(v2v_pca_cm=v2v_cm(x0, truth), v2v_deformer_cm=v2v_cm(verts, truth),
+                v2p_pca_cm=v2p_cm(x0, truth, faces), v2p_deformer_cm=v2p_cm(verts, truth, faces))

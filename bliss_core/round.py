@@ -1,0 +1,101 @@
+"""One BLiSS round in plain Python: `run_round` is paper Algorithm 1 (DESIGN.md section 1, steps 1-4), one
+call per step. The Prefect flow `flows.round.round_flow` runs the same steps as tasks; `map_fn` is the only
+thing a scheduler changes here (builtin `map`, a thread pool's `map`, ...).
+
+1. B_PCA = PCA(R_PCA)                                        round_steps.rebuild_pca
+2. for (X, S_X) in R_DEFORM: X0 = g(S_X); train f            scan_steps.prepare_pair (per scan), retrain_deformer
+3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)         register_and_score (per scan)
+   (and, where ground truth exists, the eval split)          scan_steps.evaluate_scan (per scan)
+4. th = min(D) + std(D) (capped); accept D < th              round_threshold, decide (per scan)
+   -> scores, candidates, registrations, rounds tables       round_steps.commit_round, report.write_round_report
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from functools import partial
+from typing import Callable, Iterable
+
+from bliss_core.config import BlissConfig, data_root
+from bliss_core.models import ModelCache
+from bliss_core.report import write_round_report
+from bliss_core.round_steps import commit_round, rebuild_pca, retrain_deformer, start_round
+from bliss_core.scan_steps import evaluate_scan, prepare_pair, register_scan, score_scan
+from bliss_core.selection import accept, threshold
+from bliss_core.template_build import resolve_template_file
+from bliss_core.threads import set_compute_threads
+from bliss_core.workspace import Workspace
+
+__all__ = ["decide", "register_and_score", "round_threshold", "run_round"]
+
+_LOG = logging.getLogger("bliss")
+
+
+def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, template: str | None = None,
+              models: ModelCache | None = None, log=None) -> dict:
+    """Run (or finish) round `number` of the workspace (a folder); returns its `rounds` row.
+
+    config: a BlissConfig (or its dict); map_fn(f, items) applies a per-scan step to every scan (default: one
+    after the other); template: path of the template .npz (default: anny-7k under the data root).
+    """
+    t_start = time.perf_counter()
+    cfg = BlissConfig.coerce(config)
+    ws = Workspace.open(workspace)
+    log = log or _LOG
+    set_compute_threads(cfg.torch_threads)
+    per_scan = dict(models=models or ModelCache(), log=log)
+    plan = start_round(ws, number, cfg, resolve_template_file(template, data_root()), log=log)
+    timings = {}
+
+    t = time.perf_counter()  # 1. the shape space
+    rebuild_pca(ws, number, plan["r_pca"], log=log)
+    timings["pca"] = time.perf_counter() - t
+
+    t = time.perf_counter()  # 2. the deformation model, trained on R_DEFORM
+    pairs = list(map_fn(partial(prepare_pair, ws, number, **per_scan), plan["r_deform"])) if cfg.trains else []
+    model = retrain_deformer(ws, number, pairs, log=log)
+    timings["deform"] = time.perf_counter() - t
+
+    t = time.perf_counter()  # 3. register and score every pending scan; evaluate the eval split
+    scores = list(map_fn(partial(register_and_score, ws, number, **per_scan), plan["pending"]))
+    list(map_fn(partial(evaluate_scan, ws, number, **per_scan), plan["eval"] if cfg.evaluate_rounds else []))
+    timings["register"] = time.perf_counter() - t
+
+    scores.sort(key=lambda s: s["scan_id"])  # 4. threshold, accept, commit
+    th = round_threshold(scores, cfg.threshold_ceiling_mm, log=log)
+    decisions = [decide(s, th["threshold_mm"]) for s in scores]
+    timings["total"] = time.perf_counter() - t_start
+    row = commit_round(ws, number, plan, decisions, th, timings, log=log)
+    write_round_report(ws, number, row, th, scores, model["model_version"])
+    return row
+
+
+def register_and_score(ws, number: int, scan_id: str, *, models: ModelCache | None = None, log=None) -> dict:
+    """Register a pending scan and score it (`scan_steps.register_scan` then `score_scan`): its score record."""
+    return score_scan(ws, number, register_scan(ws, number, scan_id, models=models, log=log), log=log)
+
+
+def round_threshold(scores: Iterable[dict], ceiling_mm: float, *, log=None) -> dict:
+    """The round's threshold (`selection.threshold`) over the scores' chamfer_mm, as a dict; logs it, and the
+    scans that could not be registered (they stay pending)."""
+    scores = list(scores)
+    log = log or _LOG
+    failed = [s["scan_id"] for s in scores if s.get("status", "ok") != "ok"]
+    if failed:
+        log.warning(f"{len(failed)} scan(s) could not be registered and stay pending: {failed[:10]}")
+    th = threshold([s.get("chamfer_mm", math.nan) for s in scores], ceiling_mm)
+    if th.n_scores == 0:
+        log.warning("no scan could be scored this round: nothing will be accepted")
+    else:
+        log.info(f"acceptance threshold {th.threshold_mm:.2f} mm: best score {th.min_mm:.2f} mm + spread "
+                 f"{th.std_mm:.2f} mm over {th.n_scores} scans"
+                 + (f", capped at the ceiling of {th.ceiling_mm:g} mm" if th.capped else ""))
+    return th.to_dict()
+
+
+def decide(score: dict, threshold_mm: float) -> dict:
+    """A scan's decision: accepted into R_PCA when its score is below the round's threshold."""
+    return dict(scan_id=score["scan_id"], chamfer_mm=score.get("chamfer_mm", math.nan),
+                accepted=accept(float(score.get("chamfer_mm", math.nan)), float(threshold_mm)))

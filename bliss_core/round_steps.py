@@ -1,0 +1,292 @@
+"""The per-round steps of a round on a workspace: plan it, rebuild the shape space, train the deformer, and
+commit the round's results to the tables (the per-scan steps are in `scan_steps`).
+
+Each takes the workspace (a `Workspace`) and the round number and returns a small record; arrays stay in the
+round's files (`round_store`). A step whose output already exists for the same inputs (content digests) reuses
+it, so a rerun of an interrupted round skips the work that is done. `log` is where a step reports (a logger).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+
+from bliss_core import tables
+from bliss_core.config import BlissConfig
+from bliss_core.errors import ConfigError, WorkspaceError
+from bliss_core.models import model_version, njf_checkpoint_version, template_content_digest
+from bliss_core.plan import RoundPlan, plan_round
+from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
+                                    sha256_arrays, write_json)
+from bliss_core.selection import usable_pairs
+
+__all__ = ["check_plan", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
+           "start_round", "utc_now"]
+
+_LOG = logging.getLogger("bliss")
+
+
+def utc_now() -> str:
+    """The current UTC time, ISO 8601 to the second (the time stamps of round.json)."""
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def check_plan(plan: RoundPlan, cfg: BlissConfig, number: int) -> None:
+    """Raise ConfigError when the round's sets cannot support its settings (too few registrations for k
+    components, or an NJF without training pairs)."""
+    if len(plan.r_pca) < cfg.k + 1:
+        raise ConfigError(f"round {number}: a shape space of k = {cfg.k} components needs at least {cfg.k + 1} "
+                          f"registrations, R_PCA has {len(plan.r_pca)} (manual registered_pca + accepted); "
+                          f"lower k or add manual registrations")
+    if cfg.trains and not plan.r_deform:
+        raise ConfigError(f"round {number}: the deformation model needs manual registrations of the "
+                          "registered_deform split, the workspace has none; add some or set deformer to \"none\"")
+
+
+def start_round(ws, number: int, cfg: BlissConfig, template_path: str, *, log=None) -> dict:
+    """Plan round `number` (its R_PCA, R_DEFORM, pending U and eval sets), check the settings against the
+    workspace, and record the round's config in rounds/<n>/round.json. Returns the plan (ids) and counts."""
+    from bliss_core.template import load_template
+
+    scans = tables.read_table(ws.table_path("scans"), "scans")
+    regs = tables.read_table(ws.table_path("registrations"), "registrations")
+    truth = {p.stem for p in ws.truth_dir.glob("*.npz")}
+    plan = plan_round(scans, regs, number, truth_ids=truth)
+    check_plan(plan, cfg, number)
+    template = load_template(Path(template_path))
+    paths = RoundPaths.of(ws, number)
+    old = read_json(paths.info)
+    if old and old.get("status") == "complete" and old.get("config_digest") != cfg.digest():
+        raise ConfigError(f"round {number} of {ws.root} is complete with other settings (config digest "
+                          f"{old.get('config_digest')}, now {cfg.digest()}); a completed round is never redone "
+                          "with new settings: run a new round or use another workspace")
+    info = dict(round=number, status=old["status"] if old and old.get("status") == "complete" else "running",
+                config=cfg.to_dict(), config_digest=cfg.digest(),
+                template=dict(path=str(Path(template_path).resolve()), name=template.name, digest=template.digest,
+                              content=template_content_digest(template)),
+                plan=dict(n_pca=len(plan.r_pca), n_deform=len(plan.r_deform), n_pending=len(plan.pending),
+                          n_eval=len(plan.eval)),
+                started_at=(old or {}).get("started_at", utc_now()))
+    write_json(paths.info, info)
+    (log or _LOG).info(
+        f"round {number}: shape space from {len(plan.r_pca)} registrations, deformation model from "
+        f"{len(plan.r_deform)} pairs, {len(plan.pending)} scans waiting to be registered, "
+        f"{len(plan.eval)} held-out scans with ground truth" + (" (resuming)" if old else ""))
+    return dict(round=number, **plan.to_dict(), config_digest=cfg.digest(), resumed=old is not None,
+                complete=info["status"] == "complete")
+
+
+def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
+    """B_PCA = PCA(R_PCA): mean + k components of the canonical registrations of `r_pca` (manual rows first,
+    accepted bliss rows otherwise), saved as rounds/<n>/pca.npz with its version (content hash)."""
+    from bliss_core.shape_space import fit_shape_space, load_shape_space, save_shape_space
+
+    t0 = time.perf_counter()
+    cfg = round_config(ws, number)
+    paths = RoundPaths.of(ws, number)
+    regs = tables.read_table(ws.table_path("registrations"), "registrations")
+    regs = regs.assign(_manual=regs["source"] == "manual").sort_values("_manual", ascending=False, kind="stable")
+    by_id = regs.drop_duplicates("scan_id").set_index("scan_id")
+    missing = [s for s in r_pca if s not in by_id.index]
+    if missing:
+        raise WorkspaceError(f"round {number}: no registration for {missing[:5]} in {ws.table_path('registrations')}")
+    verts = tables.stack_verts(by_id.loc[list(r_pca), "verts"])  # (N, V, 3)
+    inputs = dict(ids=sha256_arrays(np.array(list(r_pca))), verts=sha256_arrays(verts), k=cfg.k)
+    old = read_json(paths.pca_info)
+    if old and old.get("inputs") == inputs and paths.pca.is_file():
+        try:
+            space = load_shape_space(paths.pca)
+            if space.version == old["version"]:
+                return dict(old, reused=True, seconds=time.perf_counter() - t0)
+        except (OSError, ValueError):
+            pass  # unreadable: rebuild below
+    space = fit_shape_space(verts.astype(np.float64), k=cfg.k)
+    save_shape_space(space, paths.pca)
+    info = dict(version=space.version, n_train=space.n_train, k=space.n_components, path=str(paths.pca),
+                explained=float(space.explained_variance_ratio.sum()), inputs=inputs)
+    write_json(paths.pca_info, info)
+    (log or _LOG).info(f"round {number}: shape space rebuilt from {space.n_train} registrations, {space.n_components} "
+                       f"components explain {100 * info['explained']:.1f} % of the shape variance "
+                       f"(version {space.version})")
+    return dict(info, reused=False, seconds=time.perf_counter() - t0)
+
+
+def retrain_deformer(ws, number: int, pairs: Sequence[dict], *, log=None) -> dict:
+    """Train the round's deformer where it trains (NJF: f on the usable pairs, X0 = g(S_X).x0 and the
+    un-posed scan -> X, the manual registration; saved as rounds/<n>/njf.safetensors), then record the round's
+    model version in rounds/<n>/model.json. A deformer that trains nothing records only the version."""
+    t0 = time.perf_counter()
+    log = log or _LOG
+    cfg = round_config(ws, number)
+    paths = RoundPaths.of(ws, number)
+    pca = read_json(paths.pca_info)
+    if pca is None:
+        raise WorkspaceError(f"round {number} has no shape space ({paths.pca_info}); rebuild it first")
+    used, failed_fits = usable_pairs(pairs, cfg.fit.max_fit_chamfer_mm)
+    njf_version, history, reused = None, {}, True
+    if cfg.trains:  # only the NJF deformer trains
+        if failed_fits:
+            log.warning(f"round {number}: {len(failed_fits)} training pair(s) left out, their fit g(S) failed "
+                        f"(Chamfer above {cfg.fit.max_fit_chamfer_mm} mm): {failed_fits}")
+        if not used:
+            raise WorkspaceError(f"round {number}: none of the {len(pairs)} registered_deform scans could be "
+                                 "fitted, so there is nothing to train the deformation model on; see the log")
+        njf_version, history, reused = _train_njf(ws, number, cfg, paths, pca["version"], used, log)
+    version = model_version(pca["version"], njf_version, cfg.digest())
+    write_json(paths.model, dict(round=number, pca_version=pca["version"], njf_version=njf_version,
+                                 config_digest=cfg.digest(), model_version=version))
+    return dict(model_version=version, njf_version=njf_version, n_pairs=len(used), reused=reused,
+                history=history, seconds=time.perf_counter() - t0)
+
+
+def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version: str, used: list, log):
+    """(checkpoint version, training history, reused) of the round's NJF, trained unless the checkpoint for the
+    same inputs (shape space, settings, pairs, warm start) is already there."""
+    from bliss_core import njf, poisson
+    from bliss_core.template import load_template
+
+    warm = _warm_start_source(ws, number) if cfg.njf_warm_start else None
+    njf_settings = {k: v for k, v in cfg.to_dict()["njf"].items() if k not in ("threads", "device")}
+    inputs = dict(pca=pca_version, njf=njf_settings, pairs=[[p["scan_id"], p["key"]] for p in used],
+                  warm_start=warm[1] if warm else None)
+    old = read_json(paths.njf_info)
+    if old and old.get("inputs") == inputs and paths.njf.is_file():
+        try:
+            if njf_checkpoint_version(paths.njf) == old.get("version"):
+                return old["version"], old.get("history", {}), True
+        except Exception:  # noqa: BLE001 - an unreadable checkpoint is retrained
+            pass
+    template = load_template(Path(round_info(ws, number)["template"]["path"]))
+    system = poisson.poisson_system(template.verts, template.faces)
+    samples = []
+    for p in used:
+        _, arrays = load_npz(Path(p["path"]))
+        samples.append(njf.prepare_sample(system, arrays["x0"], arrays["scan_canonical"],
+                                          target=arrays["target"], pose=arrays["pose"], config=cfg.njf))
+    init = njf.load_checkpoint(warm[0], system) if warm else None
+    model, hist = njf.train_njf(system, samples, cfg.njf, init_state=init, progress=False)
+    njf.save_checkpoint(model, model.config, paths.njf)
+    version = njf_checkpoint_version(paths.njf)
+    history = dict(loss_first=hist["loss"][0], loss_last=hist["loss"][-1], steps=hist["steps"],
+                   seconds=hist["seconds"], seconds_per_step=hist["seconds_per_step"],
+                   best_epoch=hist.get("best_epoch"), validation_loss=(hist.get("validation_loss") or [None])[-1],
+                   **{k: hist[k] for k in ("correction_ridge_weight", "correction_loo_rmse_cm", "x0_rmse_cm")
+                      if k in hist})
+    write_json(paths.njf_info, dict(version=version, inputs=inputs, history=history, path=str(paths.njf)))
+    log.info(f"round {number}: deformation model trained on {len(samples)} pairs in {hist['seconds']:.0f} s, "
+             f"loss {hist['loss'][0]:.3g} -> {hist['loss'][-1]:.3g}"
+             + (f" (warm start from round {warm[2]})" if warm else ""))
+    return version, history, False
+
+
+def _warm_start_source(ws, number: int):
+    """(checkpoint path, version, round) of the latest earlier round with a trained NJF, or None."""
+    for r in range(number - 1, 0, -1):
+        p = RoundPaths.of(ws, r)
+        info = read_json(p.njf_info)
+        if info and p.njf.is_file():
+            return p.njf, info["version"], r
+    return None
+
+
+# ---- merging the round's rows into the tables (pure) ----------------------------------------------------------
+
+
+def merge_round_rows(old: pd.DataFrame, schema, number: int, rows: Sequence[dict]) -> pd.DataFrame:
+    """`old` (a table with a round column) with its rows of round `number` replaced by `rows` (sorted by
+    scan_id); other rounds' rows are kept as they are, in their order."""
+    keep = old[old["round"] != number]
+    new = tables.to_arrow(schema, sorted(rows, key=lambda r: r["scan_id"])).to_pandas()
+    return pd.concat([keep, new], ignore_index=True) if len(keep) else new
+
+
+def new_registrations(regs: pd.DataFrame, number: int, accepted: set, verts_of: dict) -> list[dict]:
+    """Rows of the registrations table for round `number`'s accepted candidates (X', never X0), sorted by
+    scan id: a scan that already has a row (manual, or accepted earlier) gets none, so no row is rewritten."""
+    present = set(regs["scan_id"])
+    return [dict(scan_id=s, source="bliss", round=number, verts=tables.verts_to_list(verts_of[s]["verts"]),
+                 pose=verts_of[s]["pose"].astype(np.float32))
+            for s in sorted(accepted) if s not in present and s in verts_of]
+
+
+def _replace_round_rows(path: Path, schema, number: int, rows: list[dict]) -> None:
+    """merge_round_rows on the table at `path`, under its lock, written atomically."""
+    with tables.file_lock(path):
+        tables.write_table(schema, merge_round_rows(tables.read_table(path, schema), schema, number, rows), path)
+
+
+def _mean_or_none(values) -> float | None:
+    return float(values.mean()) if len(values) else None
+
+
+def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], threshold_info: dict, timings: dict,
+                 *, log=None) -> dict:
+    """Write the round's results: scores (threshold, accepted), candidates (every registered scan), the
+    accepted registrations (source bliss; manual rows and earlier rounds' rows are never touched), the
+    round's evaluation summary and its `rounds` row; mark the round complete. Idempotent. Returns the row."""
+    log = log or _LOG
+    paths = RoundPaths.of(ws, number)
+    model = read_json(paths.model) or {}
+    version = model.get("model_version")
+    th = float(threshold_info["threshold_mm"])
+    accepted = {d["scan_id"] for d in decisions if d["accepted"]}
+    decided = {d["scan_id"] for d in decisions}
+
+    # scores: every scan of the round gets the threshold and its decision
+    scores = tables.read_table(ws.table_path("scores"), "scores")
+    mine = scores[(scores["round"] == number) & scores["scan_id"].isin(decided)].to_dict("records")
+    for row in mine:
+        row.update(threshold_mm=th, accepted=row["scan_id"] in accepted)
+    _replace_round_rows(ws.table_path("scores"), tables.SCORES, number, mine)
+
+    # candidates: X' of every registered scan, from its per-scan file
+    cands, verts_of = [], {}
+    for row in mine:
+        found = load_candidate(paths.candidate(row["scan_id"]), {"model_version": version} if version else None)
+        if found is None:
+            continue
+        arrays = verts_of[row["scan_id"]] = found[1]
+        cands.append(dict(round=number, scan_id=row["scan_id"], verts=tables.verts_to_list(arrays["verts"]),
+                          pose=arrays["pose"].astype(np.float32), betas=arrays["betas"].astype(np.float32),
+                          chamfer_mm=float(row["chamfer_mm"])))
+    _replace_round_rows(ws.table_path("candidates"), tables.CANDIDATES, number, cands)
+
+    # registrations: accepted X' appended; an existing row (manual, or accepted earlier) is never rewritten
+    regs = tables.read_table(ws.table_path("registrations"), "registrations")
+    stale = set(regs.loc[(regs["source"] == "bliss") & (regs["round"] == number), "scan_id"]) - accepted
+    if stale:  # accepted by an earlier attempt of this round with other settings: kept, never lost
+        log.warning(f"round {number}: {len(stale)} registration(s) accepted by an earlier attempt of this round "
+                    f"are kept although this attempt did not accept them: {sorted(stale)[:5]}")
+    new_rows = new_registrations(regs, number, accepted, verts_of)
+    if new_rows:
+        tables.upsert_rows(ws.table_path("registrations"), tables.REGISTRATIONS, new_rows, key=("scan_id",))
+
+    # evaluation summary, in scan order: the rows arrive in the order the scans finished, and a float sum
+    # depends on its order
+    evals = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)
+    evals = evals[(evals["round"] == number) & (evals["model_version"] == version)]
+    evals = evals[evals["scan_id"].isin(plan.get("eval", []))].sort_values("scan_id")
+    v2v_pca, v2v_deformer = _mean_or_none(evals["v2v_pca_cm"]), _mean_or_none(evals["v2v_deformer_cm"])
+    row = dict(round=number, n_pca=len(plan["r_pca"]), n_deform=len(plan["r_deform"]),
+               n_pending=len(plan["pending"]), threshold_mm=th, n_accepted=len(accepted),
+               v2v_pca_cm=v2v_pca, v2v_deformer_cm=v2v_deformer,
+               seconds_pca=float(timings.get("pca", 0.0)), seconds_deform=float(timings.get("deform", 0.0)),
+               seconds_register=float(timings.get("register", 0.0)), seconds_total=float(timings.get("total", 0.0)))
+    tables.upsert_rows(ws.table_path("rounds"), tables.ROUNDS, [row], key=("round",))
+
+    info = round_info(ws, number)
+    info.update(status="complete", completed_at=utc_now(), model_version=version,
+                threshold=threshold_info, n_accepted=len(accepted), n_candidates=len(cands),
+                v2v_pca_cm=v2v_pca, v2v_deformer_cm=v2v_deformer, n_eval=int(len(evals)))
+    write_json(paths.info, info)
+    log.info(f"round {number} complete: {len(accepted)} of {len(decisions)} scans accepted into the shape space "
+             f"(threshold {th:.2f} mm)"
+             + (f"; held-out v2v {v2v_pca:.2f} cm with PCA only, {v2v_deformer:.2f} cm with PCA + "
+                f"{round_config(ws, number).deformer}" if v2v_pca is not None else ""))
+    return row

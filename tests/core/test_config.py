@@ -1,0 +1,72 @@
+"""bliss_core.config: the settings of a run, their validation, JSON round trip, older versions and digest."""
+
+import math
+
+import pytest
+
+from bliss_core.config import BlissConfig
+from bliss_core.errors import ConfigError
+
+
+class TestBlissConfig:
+    def test_defaults_are_valid_and_round_trip_through_json(self):
+        cfg = BlissConfig()
+        assert cfg.k == 11 and cfg.deformer == "njf" and cfg.trains
+        again = BlissConfig.coerce(cfg.to_json())
+        assert again == cfg and again.digest() == cfg.digest()
+
+    def test_partial_dicts_fill_in_defaults_including_nested_settings(self):
+        cfg = BlissConfig.from_dict({"k": 8, "njf": {"epochs": 3}, "fit": {"trust_radius": [0.1, 0.02]}})
+        assert cfg.k == 8 and cfg.njf.epochs == 3 and cfg.njf.width == 128
+        assert cfg.fit.trust_radius == (0.1, 0.02)
+
+    @pytest.mark.parametrize("bad", [
+        {"k": 0}, {"k": 2.5}, {"k": "11"}, {"threshold_ceiling_mm": -1}, {"threshold_ceiling_mm": math.inf},
+        {"chamfer_trim_fraction": 1.0}, {"rounds": 0}, {"max_workers": -2}, {"torch_threads": 0},
+        {"task_runner": "ray"}, {"use_njf": "yes"}, {"deformer": "cpd"}, {"dask_address": ""}, {"njf": {"epochs": 0}},
+        {"fit": {"fine_points": 0}}, {"fit": {"coarse_points": "many"}}, {"colour": "blue"}, {"njf": {"wdth": 3}},
+    ])
+    def test_bad_values_raise_config_error_naming_the_setting(self, bad):
+        with pytest.raises(ConfigError) as err:
+            BlissConfig.from_dict(bad)
+        key = next(iter(bad))
+        inner = bad[key]
+        name = next(iter(inner)) if isinstance(inner, dict) else key
+        assert name in str(err.value) or key in str(err.value)
+
+    def test_digest_keys_results_not_run_control(self):
+        base = BlissConfig()
+        assert base.replace(max_workers=7, rounds=9, task_runner="dask").digest() == base.digest()
+        assert base.replace(k=10).digest() != base.digest()
+        assert BlissConfig.from_dict({"njf": {"epochs": 5}}).digest() != base.digest()
+
+    def test_not_a_mapping_is_refused(self):
+        with pytest.raises(ConfigError):
+            BlissConfig.coerce([1, 2])
+        with pytest.raises(ConfigError):
+            BlissConfig.coerce("{not json")
+
+
+    def test_digest_of_the_default_settings_is_stable(self):
+        """Digests key every stored result: these are the digests of versions before the one deformer setting,
+        so existing workspaces keep their results."""
+        assert BlissConfig().digest() == "f688f7f2c375a4a0"
+        assert BlissConfig(deformer="none").digest() == "a16ceb4d8c4ab4af"
+        assert BlissConfig(deformer="edge").digest() == "46aed390207a5e34"
+        assert BlissConfig(deformer="displacement").digest() == "f669059a11b3b3ff"
+        assert BlissConfig(k=8, deformer="none").digest() == "350b254bf6143614"
+
+    def test_settings_of_older_versions_load(self):
+        """round.json of older versions: use_njf false is the "none" deformer; use_njf true keeps `deformer`."""
+        old = {k: v for k, v in BlissConfig().to_dict().items() if k != "deformer"}
+        assert BlissConfig.from_dict(dict(old, use_njf=False)).deformer == "none"
+        assert BlissConfig.from_dict(dict(old, use_njf=True)) == BlissConfig()
+        assert BlissConfig.from_dict(dict(old, use_njf=True, deformer="edge")).deformer == "edge"
+        assert BlissConfig.from_dict(dict(old, use_njf=False, deformer="njf")).deformer == "none"
+        assert "use_njf" not in BlissConfig().to_dict()
+
+    def test_only_njf_trains_and_each_deformer_has_its_own_digest(self):
+        cfgs = [BlissConfig(deformer=d) for d in ("none", "njf", "displacement", "edge")]
+        assert [c.trains for c in cfgs] == [False, True, False, False]
+        assert len({c.digest() for c in cfgs}) == 4
+        assert all(BlissConfig.from_dict(c.to_dict()) == c for c in cfgs)

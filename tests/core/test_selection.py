@@ -1,0 +1,49 @@
+"""bliss_core.selection: the acceptance threshold, acceptance, and the training pairs a round uses."""
+
+import math
+
+import numpy as np
+import pytest
+
+from bliss_core.config import BlissConfig
+from bliss_core.errors import ConfigError
+from bliss_core.selection import accept, pair_usable, threshold, usable_pairs
+
+
+class TestThreshold:
+    def test_min_plus_population_std(self):
+        d = [10.0, 11.0, 12.0, 15.0]
+        th = threshold(d, ceiling_mm=100)
+        assert th.threshold_mm == pytest.approx(10.0 + np.std(d))
+        assert th.min_mm == 10.0 and not th.capped and th.n_scores == 4
+
+    def test_capped_by_the_ceiling(self):
+        th = threshold([30.0, 60.0], ceiling_mm=20.0)
+        assert th.threshold_mm == 20.0 and th.capped
+        assert not accept(30.0, th.threshold_mm)  # a non-body is not accepted for being the best left
+
+    def test_non_finite_scores_are_ignored_and_none_left_means_nan(self):
+        assert threshold([math.nan, 10.0, math.inf], 50).n_scores == 1
+        th = threshold([math.nan], 50)
+        assert math.isnan(th.threshold_mm) and not accept(1.0, th.threshold_mm)
+
+    def test_accept_is_strict(self):
+        assert accept(9.99, 10.0) and not accept(10.0, 10.0) and not accept(math.nan, 10.0)
+
+    def test_bad_ceiling(self):
+        with pytest.raises(ConfigError):
+            threshold([1.0], 0)
+
+
+
+def test_pairs_with_a_failed_fit_are_not_used_for_training():
+    ceiling = BlissConfig().fit.max_fit_chamfer_mm
+    assert pair_usable(0.4 * ceiling, ceiling) and pair_usable(ceiling, ceiling)
+    assert not pair_usable(1.9 * ceiling, ceiling) and not pair_usable(float("nan"), ceiling)
+
+
+def test_usable_pairs_sorts_and_drops_failed_fits_and_failed_pairs():
+    pairs = [dict(scan_id="b", status="ok", fit_chamfer_mm=3.0), dict(scan_id="a", status="ok", fit_chamfer_mm=2.0),
+             dict(scan_id="c", status="ok", fit_chamfer_mm=99.0), dict(scan_id="d", status="failed")]
+    used, failed = usable_pairs(pairs, max_fit_chamfer_mm=10.0)
+    assert [p["scan_id"] for p in used] == ["a", "b"] and failed == ["c"]

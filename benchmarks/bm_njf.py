@@ -17,7 +17,7 @@ Prints the machine, then
 3. --real: the round's own path instead of stand-ins. A PCA (k = 11) of the registered_pca manual
    registrations (as tasks/rounds.py rebuild_pca); pairs from g(S) exactly as tasks/scans.py prepare_pair
    (`register.deform_pair`, with the fitted pose for the pose correction), the pairs whose fit failed
-   left out as retrain_njf does; the eval scans
+   left out as retrain_deformer does; the eval scans
    registered and scored exactly as evaluate_scan (`register_points`, `evaluate_registration`). Prints eval
    v2v (cm) PCA only vs PCA + NJF, median and mean, and the training time.
 OMP/OpenBLAS threads are set to 1 before any import and torch.set_num_threads(1).
@@ -44,7 +44,7 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # repo root: reuse the tests' input builders
 
 from benchmarks.common import machine  # noqa: E402
-from bliss_core import njf, scan_io, skinning, synth  # noqa: E402
+from bliss_core import njf, njf_config, njf_inputs, njf_network, scan_io, skinning, synth  # noqa: E402
 from bliss_core import poisson as po  # noqa: E402
 from bliss_core.metrics import v2v_cm  # noqa: E402
 from bliss_core.shape_space import fit_shape_space, project, reconstruct  # noqa: E402
@@ -90,14 +90,14 @@ def pca_of(workspace: Path, k: int = 11):
 
 def timing(system, config, pairs, n_steps: int = 30):
     """(median s per training step, median s per scan for prepare_sample, for network + solve)."""
-    train = [njf.prepare_sample(system, x0, scan, target, config=config) for x0, scan, target in pairs[:2]]
+    train = [njf_inputs.prepare_sample(system, x0, scan, target, config=config) for x0, scan, target in pairs[:2]]
     epochs = max(1, n_steps // len(train))
     _, history = njf.train_njf(system, train, dataclasses.replace(config, epochs=epochs), progress=False)
-    model = njf._seeded_model(config, njf.topology_digest(system))  # untrained: same cost as a trained one
+    model = njf_network.seeded_model(config, njf_inputs.topology_digest(system))  # untrained: same cost as a trained one
     prep, net = [], []
     for x0, scan, _ in pairs:
         t0 = time.perf_counter()
-        sample = njf.prepare_sample(system, x0, scan, config=config)
+        sample = njf_inputs.prepare_sample(system, x0, scan, config=config)
         t1 = time.perf_counter()
         njf.predict(model, system, [sample])
         prep.append(t1 - t0)
@@ -107,10 +107,10 @@ def timing(system, config, pairs, n_steps: int = 30):
 
 def accuracy(system, config, train_pairs, eval_pairs, label: str):
     t0 = time.perf_counter()
-    train = [njf.prepare_sample(system, x0, scan, target, config=config) for _, x0, scan, target in train_pairs]
+    train = [njf_inputs.prepare_sample(system, x0, scan, target, config=config) for _, x0, scan, target in train_pairs]
     prep_s = time.perf_counter() - t0
     model, history = njf.train_njf(system, train, config, progress=sys.stderr.isatty())
-    evals = [njf.prepare_sample(system, x0, scan, config=config) for _, x0, scan, _ in eval_pairs]
+    evals = [njf_inputs.prepare_sample(system, x0, scan, config=config) for _, x0, scan, _ in eval_pairs]
     preds = njf.predict(model, system, evals)
     v2v_x0 = float(np.mean([v2v_cm(x0, target) for _, x0, _, target in eval_pairs]))
     v2v_njf = float(np.mean([v2v_cm(p, target) for p, (_, _, _, target) in zip(preds, eval_pairs)]))
@@ -159,7 +159,7 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
             skipped.append(f"{scan_id} ({fit.fit_chamfer_mm:.0f} mm)")
             continue
         target = tables.list_to_verts(manual.loc[scan_id, "verts"])
-        samples.append(njf.prepare_sample(system, x0, canonical, target, pose=fit.pose, config=config))
+        samples.append(njf_inputs.prepare_sample(system, x0, canonical, target, pose=fit.pose, config=config))
     prep_s = time.perf_counter() - t0
     model, history = njf.train_njf(system, samples, config, progress=sys.stderr.isatty())
     print(f"real loop: {len(samples)} pairs from g(S) in {prep_s:.0f} s (left out, fit failed: {skipped or 'none'}); "
@@ -192,7 +192,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--template", type=Path, default=DEFAULT_TEMPLATE)
     parser.add_argument("--workspace", type=Path, default=DEFAULT_WORKSPACE)
-    parser.add_argument("--epochs", type=int, default=njf.NJFConfig().epochs)
+    parser.add_argument("--epochs", type=int, default=njf_config.NJFConfig().epochs)
     parser.add_argument("--paper-scale", action="store_true",
                         help=f"train on {PAPER_PAIRS} unregistered scans (stand-in for |R_DEFORM| = 100)")
     parser.add_argument("--long", type=float, default=0.0, help="also train this many times the epochs")
@@ -201,7 +201,7 @@ def main() -> None:
     parser.add_argument("--eval-limit", type=int, default=None, help="--real: at most this many eval scans")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    config = njf.NJFConfig(epochs=args.epochs, threads=1, device="cpu")
+    config = njf_config.NJFConfig(epochs=args.epochs, threads=1, device="cpu")
 
     template = load_template(args.template)
     system = po.poisson_system(template.verts, template.faces)

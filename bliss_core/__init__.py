@@ -4,10 +4,18 @@ Modules, one concept each:
 - body model: `template` (the template, skeleton, skinning, joint regressor), `template_build` (anny-7k from
   Anny), `anny_body` (the only module that imports anny), `skinning` (forward kinematics, LBS, inverse LBS);
 - data: `scanner` (the virtual 4-tower body scanner), `synth` (synthetic collections), `scan_io` (reading and
-  validating scans), `workspace` (the folder contract and ingest), `tables` (Parquet schemas, atomic writes);
-- the method: `chamfer` and `metrics`, `shape_space` (PCA), `fit` (the projection g(S)), `poisson` and `njf`
-  (the Neural Jacobian Field), `baselines` (non-rigid baselines), `registration` (the per-scan pipeline and the
-  run's configuration).
+  validating scans), `workspace` (the folder contract and ingest), `tables` (every Parquet schema, atomic writes);
+- the method: `chamfer` and `metrics`, `shape_space` (PCA), `fit` (the projection g(S)), `poisson` (the Poisson
+  system), the NJF deformation network f (`njf_config` its settings, `njf_inputs` its per-face features,
+  `pose_correction`, `njf_network`, `njf` training and inference, `njf_checkpoint`), `baselines` (non-rigid
+  baselines), `peers` (trimesh's non-rigid ICP, for comparison), `diversity` (Table 4);
+- one round (paper Algorithm 1): `config` (BlissConfig, the data root), `plan` (the round's sets), `deformers`
+  (the Deformer protocol: none, njf, displacement, edge), `models` (a round's model, its version, the model
+  cache), `register` (the per-scan path g -> deformer -> pose, and the score), `selection` (threshold,
+  acceptance, usable pairs), `round_store` (a round's files and their I/O), `round_steps` and `scan_steps` (the
+  steps on a workspace), `round` (`run_round`: Algorithm 1 in plain Python);
+- support: `report` (rendering: PNG figures, markdown, PLY meshes, the machine), `checks` (setting type checks),
+  `threads` (compute thread counts), `errors` (the error hierarchy).
 
 Dimension letters used in docstrings: V vertices, F faces, P scan points, J joints, K components, B batch,
 G fitted bone groups.

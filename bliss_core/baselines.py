@@ -29,18 +29,16 @@ Solver (alternating, every step lowers E for the current correspondences):
    For the displacement kind the matrix is diagonal and the step is a per-vertex weighted average.
 Repeat until the RMS vertex move of an iteration is below `tolerance_m`, or for `iterations`.
 
-Why not Adam on the Chamfer loss: on a demo scan (7k vertices, 100k points, one thread) this solver stops in
-0.2 s (displacement, ~10 iterations) and 0.5-1 s (edge, ~30 iterations); Adam on the same energy with
-correspondences recomputed every step needs 300 steps (~4-6 s) to settle, reaching a 2-8 % lower energy
-but the same or worse canonical v2v.
+Why this solver and not Adam on the Chamfer loss: it stops in a fraction of the iterations for the same or a
+better canonical v2v (measured: docs/BENCHMARKS.md, "Figures behind design choices").
 
 Un-posing: the vertex correspondence is known, so each vertex is un-posed with its own blended transform of
 X0, T_v = sum_j W[v, j] A_j = [M_v | t_v]:  x'_v = T_v^-1 (y0_v + d_v) = x0_v + M_v^-1 d_v.
 So `posed` is exactly the LBS of `canonical` with X0's joints (`NonRigidResult.joints`). Posing `canonical`
 with `skinning.pose_verts` instead regresses the joints from `canonical` itself; the anny-7k joint regressor
 has large cancelling weights (L1 norm up to ~1,400 per joint), so a few millimetres of per-vertex offsets
-move some joints by centimetres, and that posed mesh misses the scan (measured: 3-39 mm mean vertex shift on
-demo scans). Re-pose a baseline's result with X0's joints.
+move some joints by centimetres, and that posed mesh misses the scan (docs/BENCHMARKS.md). Re-pose a
+baseline's result with X0's joints.
 
 Dimension letters: V vertices, F faces, E edges, J joints, P scan points (P' after subsampling).
 """

@@ -23,7 +23,7 @@ import numpy as np
 from bliss_core import skinning
 
 if TYPE_CHECKING:
-    from bliss_core.njf import NJFModel
+    from bliss_core.njf_network import NJFModel
     from bliss_core.poisson import PoissonSystem
     from bliss_core.template import Template
 
@@ -73,7 +73,7 @@ class NoDeformer:
 
 @dataclass(frozen=True, eq=False)
 class NJFDeformer:
-    """A trained NJF (`njf.NJFModel`) on the template's Poisson system."""
+    """A trained NJF (`njf_network.NJFModel`) on the template's Poisson system."""
 
     system: "PoissonSystem"
     model: "NJFModel"
@@ -81,10 +81,10 @@ class NJFDeformer:
     name: str = "njf"
 
     def deform(self, template, x0, pose, points) -> Deformation:
-        from bliss_core import njf
+        from bliss_core import njf, njf_inputs
 
         canonical = unpose_scan(template, points, x0, pose)
-        sample = njf.prepare_sample(self.system, x0, canonical, pose=pose, config=self.model.config)
+        sample = njf_inputs.prepare_sample(self.system, x0, canonical, pose=pose, config=self.model.config)
         verts = njf.predict(self.model, self.system, [sample])[0]
         # f's pose correction reshapes X0 and moves its centroid by t; the root translation moves back by t, so
         # the body stays where g placed it (a pure shift of X' with it poses to the same mesh: the joints move

@@ -69,12 +69,12 @@ def make_deformer(config: BlissConfig, template: Template, njf_path: Path | None
     if config.deformer == "none":
         return NoDeformer()
     if config.deformer == "njf":
-        from bliss_core import njf, poisson
+        from bliss_core import njf_checkpoint, poisson
 
         if njf_path is None:
             raise WorkspaceError("the njf deformer needs its trained weights (njf.safetensors); train them first")
         system = poisson.poisson_system(template.verts, template.faces)
-        return NJFDeformer(system, njf.load_checkpoint(njf_path, system), njf_checkpoint_version(njf_path))
+        return NJFDeformer(system, njf_checkpoint.load_checkpoint(njf_path, system), njf_checkpoint_version(njf_path))
     return NonRigidDeformer(config.deformer)
 
 

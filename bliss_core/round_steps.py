@@ -148,7 +148,7 @@ def retrain_deformer(ws, number: int, pairs: Sequence[dict], *, log=None) -> dic
 def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version: str, used: list, log):
     """(checkpoint version, training history, reused) of the round's NJF, trained unless the checkpoint for the
     same inputs (shape space, settings, pairs, warm start) is already there."""
-    from bliss_core import njf, poisson
+    from bliss_core import njf, njf_checkpoint, njf_inputs, poisson
     from bliss_core.template import load_template
 
     warm = _warm_start_source(ws, number) if cfg.njf_warm_start else None
@@ -167,11 +167,11 @@ def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version
     samples = []
     for p in used:
         _, arrays = load_npz(Path(p["path"]))
-        samples.append(njf.prepare_sample(system, arrays["x0"], arrays["scan_canonical"],
+        samples.append(njf_inputs.prepare_sample(system, arrays["x0"], arrays["scan_canonical"],
                                           target=arrays["target"], pose=arrays["pose"], config=cfg.njf))
-    init = njf.load_checkpoint(warm[0], system) if warm else None
+    init = njf_checkpoint.load_checkpoint(warm[0], system) if warm else None
     model, hist = njf.train_njf(system, samples, cfg.njf, init_state=init, progress=False)
-    njf.save_checkpoint(model, model.config, paths.njf)
+    njf_checkpoint.save_checkpoint(model, model.config, paths.njf)
     version = njf_checkpoint_version(paths.njf)
     history = dict(loss_first=hist["loss"][0], loss_last=hist["loss"][-1], steps=hist["steps"],
                    seconds=hist["seconds"], seconds_per_step=hist["seconds_per_step"],

@@ -8,7 +8,6 @@ import math
 import os
 import re
 import threading
-from pathlib import Path
 
 import numpy as np
 
@@ -63,16 +62,14 @@ EMBEDDED_SERVER_SETTINGS = {
     "PREFECT_API_EVENTS_STREAM_OUT_ENABLED": "false",  # live event stream to outside subscribers
     "PREFECT_SERVER_LOGS_STREAM_OUT_ENABLED": "false",  # live log stream to outside subscribers
     # the task-run recorder writes task-run states in batches of up to 100 (at least every 5 s) instead of one
-    # database transaction per state event: a third of its CPU per task run (12 -> 4 ms here)
+    # database transaction per state event (its cost: docs/BENCHMARKS.md)
     "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_BATCH_SIZE": "100",
     "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_READ_BATCH_SIZE": "100",
 }
 """Settings of Prefect's temporary local server: its services that serve only a UI, automations or outside
 subscribers (none of which the temporary server has) off, and task-run states recorded in batches. Flow and task
 runs, their states, logs and artifacts are still recorded (in $PREFECT_HOME/prefect.db, which a later `prefect
-server start` shows), a few seconds later at most. On the cores the scans are registered on, the services cost the
-server about a quarter of its CPU per task run and the one-by-one writes two thirds of the rest
-(benchmarks/bm_round.py)."""
+server start` shows), a few seconds later at most. What they cost a round: docs/BENCHMARKS.md (bm_round)."""
 
 
 def configure_embedded_server() -> bool:
@@ -89,8 +86,8 @@ def configure_embedded_server() -> bool:
 
 
 EMBEDDED_SERVER_NICENESS = 10
-"""Scheduling priority of the temporary server while rounds run: recording each task run costs it ~25 ms of CPU,
-which on a machine whose cores all register scans is taken from the scans; niced, it records them in the time
+"""Scheduling priority (nice value) of the temporary server while rounds run: recording task runs costs it CPU
+that, on a machine whose cores all register scans, is taken from the scans; niced, it records them in the time
 the round leaves idle (its records lag a little behind)."""
 
 

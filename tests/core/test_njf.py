@@ -7,19 +7,19 @@ import numpy as np
 import pytest
 import torch
 
-from bliss_core import njf
+from bliss_core import njf, njf_checkpoint, njf_config, njf_inputs, njf_network, pose_correction
 from bliss_core import poisson as po
 from bliss_core.errors import BlissError, ConfigError
 from tests.core.test_poisson import icosphere, naive_jacobians
 
 # ---- input builders (also used by benchmarks/bm_njf.py) -----------------------------------------------------
 
-def tiny_config(**changes) -> njf.NJFConfig:
+def tiny_config(**changes) -> njf_config.NJFConfig:
     """Small, fast settings for tests."""
     base = dict(width=16, depth=2, code_width=8, n_scan_points=64, n_shape_points=32, n_neighbours=4,
                 smoothing_steps=2, epochs=3, lr=3e-3, validation_fraction=0.0, threads=1, device="cpu")
     base.update(changes)
-    return njf.NJFConfig(**base)
+    return njf_config.NJFConfig(**base)
 
 
 def deformed(verts: np.ndarray, seed: int) -> np.ndarray:
@@ -65,7 +65,7 @@ def sphere():
 @pytest.fixture(scope="module")
 def samples(sphere):
     cfg = tiny_config()
-    return [njf.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in make_pairs(sphere, 3)]
+    return [njf_inputs.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in make_pairs(sphere, 3)]
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +81,7 @@ def state_equal(a: dict, b: dict) -> bool:
 
 
 def test_untrained_model_reproduces_x0(sphere, samples):
-    model = njf.NJFModel(tiny_config())
+    model = njf_network.NJFModel(tiny_config())
     pairs = make_pairs(sphere, 3)
     for pred, (x0, _, _) in zip(njf.predict(model, sphere, samples), pairs):
         np.testing.assert_allclose(pred, x0, atol=1e-12)
@@ -92,8 +92,8 @@ def test_untrained_model_reproduces_x0_on_template(template):
     cfg = tiny_config()
     x0 = deformed(template.verts, 3)
     scan = surface_points(x0, template.faces, 2000, 4)
-    sample = njf.prepare_sample(system, x0, scan, config=cfg)
-    (pred,) = njf.predict(njf.NJFModel(cfg), system, [sample])
+    sample = njf_inputs.prepare_sample(system, x0, scan, config=cfg)
+    (pred,) = njf.predict(njf_network.NJFModel(cfg), system, [sample])
     np.testing.assert_allclose(pred, x0, atol=1e-10)
 
 
@@ -101,10 +101,10 @@ def test_perfect_deltas_reach_target(sphere, samples):
     """A = (J(X) - J(X0)) B integrates to the target exactly: zero loss is reachable."""
     s = samples[0]
     deltas = (s.target_tangent - s.base_tangent).float()[None]
-    P = njf.jacobians_of(sphere, s.base_jacobians[None], deltas.double())
+    P = njf_network.jacobians_of(sphere, s.base_jacobians[None], deltas.double())
     verts = po.PoissonSolve.apply(P, sphere)
     np.testing.assert_allclose(verts[0].numpy(), s.target.numpy(), atol=1e-10)
-    _, vertex, jacobian = njf.losses(tiny_config(), [s], deltas.double(), verts, "cpu")
+    _, vertex, jacobian = njf_network.losses(tiny_config(), [s], deltas.double(), verts, "cpu")
     assert vertex.item() < 1e-12 and jacobian.item() < 1e-12
 
 
@@ -122,14 +122,14 @@ def naive_vertex_normals(verts, faces):
 
 def test_vertex_normals_match_naive(sphere):
     x = deformed(sphere.verts, 5)
-    np.testing.assert_allclose(njf.vertex_normals(sphere, x), naive_vertex_normals(x, sphere.faces), atol=1e-12)
+    np.testing.assert_allclose(njf_inputs.vertex_normals(sphere, x), naive_vertex_normals(x, sphere.faces), atol=1e-12)
 
 
 def test_face_features_match_naive(sphere):
     cfg = tiny_config(n_neighbours=3, smoothing_steps=0)
     x0, scan, _ = make_pairs(sphere, 1, seed=9)[0]
-    feats = njf.face_features(sphere, x0, scan, cfg)
-    assert feats.shape == (sphere.n_faces, njf.FACE_FEATURES)
+    feats = njf_inputs.face_features(sphere, x0, scan, cfg)
+    assert feats.shape == (sphere.n_faces, njf_inputs.FACE_FEATURES)
     faces = sphere.faces
     n = naive_vertex_normals(x0, faces)
     # per vertex: mean of the 3 nearest scan points (brute force), offset, along-normal, nearest distance
@@ -150,7 +150,7 @@ def test_face_features_match_naive(sphere):
 
 
 def test_smoothing_averages_one_ring(sphere):
-    S = njf._topology(sphere).smoothing
+    S = njf_inputs.smoothing_matrix(sphere)
     v = 7
     ring = np.unique(sphere.faces[(sphere.faces == v).any(1)])
     x = np.random.default_rng(0).standard_normal(sphere.n_verts)
@@ -206,13 +206,13 @@ def test_training_with_regularization_and_batches_runs(sphere, samples):
 
 def test_validation_keeps_best_epoch(sphere):
     cfg = tiny_config(epochs=6, validation_fraction=0.25)
-    samples = [njf.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in scaled_pairs(sphere, 4)]
+    samples = [njf_inputs.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in scaled_pairs(sphere, 4)]
     model, history = njf.train_njf(sphere, samples, cfg, progress=False)
     assert history["n_train"] == 3 and history["n_validation"] == 1 and history["steps"] == 18
     val = history["validation_loss"]
     assert min(val) < history["initial_validation_loss"]  # training helped the held-out pair here
     assert len(val) == 6 and history["best_epoch"] == int(np.argmin(val)) + 1
-    held_out = [s for s in samples if njf._validation_loss(model, sphere, [s], cfg, "cpu") == pytest.approx(min(val))]
+    held_out = [s for s in samples if njf.validation_loss(model, sphere, [s], cfg, "cpu") == pytest.approx(min(val))]
     assert len(held_out) == 1  # the returned weights are those of the best epoch
 
 
@@ -221,10 +221,10 @@ def test_validation_keeps_starting_weights_when_no_epoch_helps(sphere):
     (X' = X0) is returned with best_epoch 0."""
     cfg = tiny_config(epochs=4, validation_fraction=0.25)
     pairs = scaled_pairs(sphere, 4)
-    held = njf._split_validation(list(range(4)), 0.25, np.random.default_rng(cfg.seed))[1]
+    held = njf.split_validation(list(range(4)), 0.25, np.random.default_rng(cfg.seed))[1]
     assert len(held) == 1
     pairs[held[0]] = (pairs[held[0]][0], pairs[held[0]][1], pairs[held[0]][0])  # target = X0
-    samples = [njf.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in pairs]
+    samples = [njf_inputs.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in pairs]
     model, history = njf.train_njf(sphere, samples, cfg, progress=False)
     assert history["best_epoch"] == 0 and history["steps"] == 12
     assert min(history["validation_loss"]) > history["initial_validation_loss"]
@@ -234,7 +234,7 @@ def test_validation_keeps_starting_weights_when_no_epoch_helps(sphere):
 
 def test_training_needs_targets(sphere):
     x0, scan, _ = make_pairs(sphere, 1)[0]
-    sample = njf.prepare_sample(sphere, x0, scan, config=tiny_config())
+    sample = njf_inputs.prepare_sample(sphere, x0, scan, config=tiny_config())
     with pytest.raises(ValueError, match="no target"):
         njf.train_njf(sphere, [sample], tiny_config(), progress=False)
     with pytest.raises(ValueError, match="no samples"):
@@ -264,7 +264,7 @@ def test_predict_keeps_x0_centroid_and_tracks_no_gradient(sphere, samples, train
 def test_predict_rejects_mismatched_samples(sphere, samples, trained):
     model, _ = trained
     x0, scan, _ = make_pairs(sphere, 1)[0]
-    other = njf.prepare_sample(sphere, x0, scan, config=tiny_config(n_neighbours=2))
+    other = njf_inputs.prepare_sample(sphere, x0, scan, config=tiny_config(n_neighbours=2))
     with pytest.raises(ValueError, match="n_neighbours"):
         njf.predict(model, sphere, [other])
     bigger = po.poisson_system(*icosphere(3))
@@ -276,25 +276,25 @@ def test_prepare_sample_checks_inputs(sphere):
     x0, scan, target = make_pairs(sphere, 1)[0]
     cfg = tiny_config()
     with pytest.raises(ValueError, match=r"x0 must have shape"):
-        njf.prepare_sample(sphere, x0[:-1], scan, config=cfg)
+        njf_inputs.prepare_sample(sphere, x0[:-1], scan, config=cfg)
     with pytest.raises(ValueError, match=r"scan_canonical must have shape"):
-        njf.prepare_sample(sphere, x0, scan[:, :2], config=cfg)
+        njf_inputs.prepare_sample(sphere, x0, scan[:, :2], config=cfg)
     with pytest.raises(ValueError, match="fewer than n_neighbours"):
-        njf.prepare_sample(sphere, x0, scan[:2], config=cfg)
+        njf_inputs.prepare_sample(sphere, x0, scan[:2], config=cfg)
     bad = scan.copy()
     bad[0, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        njf.prepare_sample(sphere, x0, bad, config=cfg)
+        njf_inputs.prepare_sample(sphere, x0, bad, config=cfg)
     with pytest.raises(ValueError, match="target must have shape"):
-        njf.prepare_sample(sphere, x0, scan, target[:5], config=cfg)
+        njf_inputs.prepare_sample(sphere, x0, scan, target[:5], config=cfg)
 
 
 def test_prepare_sample_is_deterministic_and_does_not_mutate(sphere):
     x0, scan, target = make_pairs(sphere, 1)[0]
     copies = [a.copy() for a in (x0, scan, target)]
-    a = njf.prepare_sample(sphere, x0, scan, target, config=tiny_config())
-    b = njf.prepare_sample(sphere, x0, scan, target, config=tiny_config())
-    for f in dataclasses.fields(njf.Sample):
+    a = njf_inputs.prepare_sample(sphere, x0, scan, target, config=tiny_config())
+    b = njf_inputs.prepare_sample(sphere, x0, scan, target, config=tiny_config())
+    for f in dataclasses.fields(njf_inputs.Sample):
         va, vb = getattr(a, f.name), getattr(b, f.name)
         assert torch.equal(va, vb) if isinstance(va, torch.Tensor) else va == vb
     for arr, copy in zip((x0, scan, target), copies):
@@ -310,14 +310,14 @@ def test_prepare_sample_is_deterministic_and_does_not_mutate(sphere):
                                     dict(max_offset_m=float("nan")), dict(n_neighbours=True)])
 def test_config_validation(change):
     with pytest.raises(ConfigError):
-        njf.NJFConfig(**change)
+        njf_config.NJFConfig(**change)
 
 
 def test_config_json_round_trip():
     cfg = tiny_config(seed=5, threads=None)
-    assert njf.NJFConfig.from_json(cfg.to_json()) == cfg
+    assert njf_config.NJFConfig.from_json(cfg.to_json()) == cfg
     with pytest.raises(ConfigError, match="unknown"):
-        njf.NJFConfig.from_json(json.dumps({"wdith": 3}))
+        njf_config.NJFConfig.from_json(json.dumps({"wdith": 3}))
 
 
 # ---- checkpoints -------------------------------------------------------------------------------------------
@@ -325,8 +325,8 @@ def test_config_json_round_trip():
 
 def test_checkpoint_round_trip_gives_identical_outputs(sphere, samples, trained, tmp_path):
     model, _ = trained
-    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
-    loaded = njf.load_checkpoint(path, sphere)
+    path = njf_checkpoint.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    loaded = njf_checkpoint.load_checkpoint(path, sphere)
     assert loaded.config == model.config and not loaded.training
     assert state_equal(loaded.state_dict(), model.state_dict())
     for a, b in zip(njf.predict(model, sphere, samples), njf.predict(loaded, sphere, samples)):
@@ -335,12 +335,12 @@ def test_checkpoint_round_trip_gives_identical_outputs(sphere, samples, trained,
 
 def test_tampered_checkpoint_fails(sphere, trained, tmp_path):
     model, _ = trained
-    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    path = njf_checkpoint.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
     data = bytearray(path.read_bytes())
     data[-5] ^= 0x01  # one bit of the last tensor
     path.write_bytes(bytes(data))
-    with pytest.raises(njf.NJFCheckpointError, match="content hash"):
-        njf.load_checkpoint(path, sphere)
+    with pytest.raises(njf_checkpoint.NJFCheckpointError, match="content hash"):
+        njf_checkpoint.load_checkpoint(path, sphere)
 
 
 def test_checkpoint_with_edited_metadata_fails(sphere, trained, tmp_path):
@@ -348,26 +348,26 @@ def test_checkpoint_with_edited_metadata_fails(sphere, trained, tmp_path):
     from safetensors import safe_open
 
     model, _ = trained
-    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    path = njf_checkpoint.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
     with safe_open(str(path), framework="pt") as fh:
         meta = fh.metadata()
     meta["config"] = meta["config"].replace('"lr": 0.003', '"lr": 0.1')
     save_file(load_file(path), path, metadata=meta)
-    with pytest.raises(njf.NJFCheckpointError, match="content hash"):
-        njf.load_checkpoint(path, sphere)
+    with pytest.raises(njf_checkpoint.NJFCheckpointError, match="content hash"):
+        njf_checkpoint.load_checkpoint(path, sphere)
 
 
 def test_truncated_or_foreign_checkpoint_fails(sphere, trained, tmp_path):
     model, _ = trained
-    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    path = njf_checkpoint.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
     path.write_bytes(path.read_bytes()[:100])
-    with pytest.raises(njf.NJFCheckpointError, match="not a readable"):
-        njf.load_checkpoint(path, sphere)
+    with pytest.raises(njf_checkpoint.NJFCheckpointError, match="not a readable"):
+        njf_checkpoint.load_checkpoint(path, sphere)
     torch.save(model.state_dict(), path)  # a pickle, not safetensors
-    with pytest.raises(njf.NJFCheckpointError):
-        njf.load_checkpoint(path, sphere)
+    with pytest.raises(njf_checkpoint.NJFCheckpointError):
+        njf_checkpoint.load_checkpoint(path, sphere)
     with pytest.raises(FileNotFoundError):
-        njf.load_checkpoint(tmp_path / "missing.safetensors", sphere)
+        njf_checkpoint.load_checkpoint(tmp_path / "missing.safetensors", sphere)
 
 
 def test_wrong_shape_checkpoint_fails(sphere, trained, tmp_path):
@@ -377,27 +377,27 @@ def test_wrong_shape_checkpoint_fails(sphere, trained, tmp_path):
     model, _ = trained
     tensors = {k: v.clone() for k, v in model.state_dict().items()}
     tensors["head.weight"] = torch.zeros(6, 99)
-    meta = {"format": njf.FORMAT_NAME, "format_version": str(njf.FORMAT_VERSION), "config": model.config.to_json(),
-            "topology": model.topology, "face_features": str(njf.FACE_FEATURES)}
-    meta["content_sha256"] = njf._content_hash(tensors, meta)
+    meta = {"format": njf_checkpoint.FORMAT_NAME, "format_version": str(njf_checkpoint.FORMAT_VERSION), "config": model.config.to_json(),
+            "topology": model.topology, "face_features": str(njf_inputs.FACE_FEATURES)}
+    meta["content_sha256"] = njf_checkpoint.content_hash(tensors, meta)
     path = tmp_path / "wrong.safetensors"
     save_file(tensors, path, metadata=meta)
-    with pytest.raises(njf.NJFCheckpointError, match="wrong shapes.*head.weight"):
-        njf.load_checkpoint(path, sphere)
+    with pytest.raises(njf_checkpoint.NJFCheckpointError, match="wrong shapes.*head.weight"):
+        njf_checkpoint.load_checkpoint(path, sphere)
 
 
 def test_checkpoint_for_another_template_fails(trained, tmp_path):
     model, _ = trained
-    path = njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
-    with pytest.raises(njf.NJFCheckpointError, match="another template") as info:
-        njf.load_checkpoint(path, po.poisson_system(*icosphere(3)))
+    path = njf_checkpoint.save_checkpoint(model, model.config, tmp_path / "njf.safetensors")
+    with pytest.raises(njf_checkpoint.NJFCheckpointError, match="another template") as info:
+        njf_checkpoint.load_checkpoint(path, po.poisson_system(*icosphere(3)))
     assert isinstance(info.value, BlissError) and isinstance(info.value, ValueError)
 
 
 def test_save_checks_config(trained, tmp_path):
     model, _ = trained
     with pytest.raises(ConfigError, match="do not match"):
-        njf.save_checkpoint(model, tiny_config(width=64), tmp_path / "x.safetensors")
+        njf_checkpoint.save_checkpoint(model, tiny_config(width=64), tmp_path / "x.safetensors")
 
 
 # ---- the pose correction (ridge regression from the fitted pose to X - X0) ----------------------------------
@@ -409,12 +409,12 @@ def test_pose_correction_recovers_a_linear_relation():
     true_w, true_b = 0.01 * rng.standard_normal((6, 12, 3)), 0.003 * rng.standard_normal((12, 3))
     true_w[5] = 0.0
     residuals = np.einsum("nd,dvk->nvk", features, true_w) + true_b + 1e-4 * rng.standard_normal((40, 12, 3))
-    fit = njf.fit_pose_correction(features, residuals)
+    fit = pose_correction.fit_pose_correction(features, residuals)
     assert fit.ridge_weight is not None and fit.loo_rmse_m < 0.1 * fit.zero_rmse_m
     assert np.isinf(fit.scale[5]) and fit.loo.shape == (40, 12, 3)
     new = rng.standard_normal((10, 6))
     new[:, 5] = 0.3
-    model = njf.NJFModel(tiny_config(), "", *njf._correction_shape(
+    model = njf_network.NJFModel(tiny_config(), "", *njf_network.correction_shape(
         {"pose_mean": fit.mean, "correction_coefficients": fit.coefficients, "correction_bias": fit.bias}))
     model.set_pose_correction(fit)
     predicted = model.pose_correction(torch.from_numpy(new)).numpy()
@@ -424,10 +424,10 @@ def test_pose_correction_recovers_a_linear_relation():
 
 def test_pose_correction_is_zero_without_evidence():
     rng = np.random.default_rng(1)
-    few = njf.fit_pose_correction(rng.standard_normal((2, 4)), rng.standard_normal((2, 5, 3)))
+    few = pose_correction.fit_pose_correction(rng.standard_normal((2, 4)), rng.standard_normal((2, 5, 3)))
     assert few.ridge_weight is None and few.basis.shape == (0, 4) and not few.bias.any() and few.loo is None
     # zero-mean noise unrelated to the features: no ridge weight beats a zero correction in leave-one-out error
-    noise = njf.fit_pose_correction(rng.standard_normal((12, 30)), 0.01 * rng.standard_normal((12, 5, 3)))
+    noise = pose_correction.fit_pose_correction(rng.standard_normal((12, 30)), 0.01 * rng.standard_normal((12, 5, 3)))
     assert noise.ridge_weight is None and noise.loo is None and not noise.bias.any()
     assert noise.loo_rmse_m == noise.zero_rmse_m
 
@@ -446,7 +446,7 @@ def posed_pairs(system: po.PoissonSystem, n: int, n_joints: int = 3):
 
 def test_training_fits_the_pose_correction_and_predict_applies_it(sphere, tmp_path):
     cfg = tiny_config(epochs=1)
-    samples = [njf.prepare_sample(sphere, x0, scan, target, pose=pose, config=cfg)
+    samples = [njf_inputs.prepare_sample(sphere, x0, scan, target, pose=pose, config=cfg)
                for x0, scan, target, pose in posed_pairs(sphere, 20)]
     model, history = njf.train_njf(sphere, samples, cfg, progress=False)
     assert model.n_pose_features == 3 * 3 - 3 and history["correction_ridge_weight"] is not None
@@ -455,22 +455,22 @@ def test_training_fits_the_pose_correction_and_predict_applies_it(sphere, tmp_pa
     pose[3] = 0.5  # a new scan whose X0 is 15 % short along x
     target = x0 * np.array([1.15, 1.0, 1.0])
     scan = surface_points(target, sphere.faces, 500, 21)
-    new = njf.prepare_sample(sphere, x0, scan, pose=pose, config=cfg)
+    new = njf_inputs.prepare_sample(sphere, x0, scan, pose=pose, config=cfg)
     (pred,) = njf.predict(model, sphere, [new])
     assert np.abs(pred - target).mean() < 0.2 * np.abs(x0 - target).mean()
     # the correction is part of the checkpoint
-    loaded = njf.load_checkpoint(njf.save_checkpoint(model, model.config, tmp_path / "njf.safetensors"), sphere)
+    loaded = njf_checkpoint.load_checkpoint(njf_checkpoint.save_checkpoint(model, model.config, tmp_path / "njf.safetensors"), sphere)
     np.testing.assert_array_equal(njf.predict(loaded, sphere, [new])[0], pred)
     # a model with a correction needs the pose of each sample
     with pytest.raises(ValueError, match="pose"):
-        njf.predict(model, sphere, [njf.prepare_sample(sphere, x0, scan, config=cfg)])
+        njf.predict(model, sphere, [njf_inputs.prepare_sample(sphere, x0, scan, config=cfg)])
 
 
 def test_pose_features_drop_root_rotation_and_translation():
     pose = np.arange(15.0)
-    np.testing.assert_array_equal(njf.pose_features(pose), np.arange(3.0, 12.0))
+    np.testing.assert_array_equal(njf_inputs.pose_features(pose), np.arange(3.0, 12.0))
     with pytest.raises(ValueError, match="pose vector"):
-        njf.pose_features(np.zeros(7))
+        njf_inputs.pose_features(np.zeros(7))
 
 
 def test_a_version_1_checkpoint_loads_without_a_centroid_offset(sphere, samples, trained, tmp_path):
@@ -478,17 +478,17 @@ def test_a_version_1_checkpoint_loads_without_a_centroid_offset(sphere, samples,
     from safetensors.torch import save_file
 
     model, _ = trained
-    tensors = {k: v.contiguous() for k, v in model.state_dict().items() if k not in njf._CORRECTION_BUFFERS}
-    meta = {"format": njf.FORMAT_NAME, "format_version": "1", "config": model.config.to_json(),
-            "topology": model.topology, "face_features": str(njf.FACE_FEATURES)}
-    meta["content_sha256"] = njf._content_hash(tensors, meta)
+    tensors = {k: v.contiguous() for k, v in model.state_dict().items() if k not in pose_correction.CORRECTION_BUFFERS}
+    meta = {"format": njf_checkpoint.FORMAT_NAME, "format_version": "1", "config": model.config.to_json(),
+            "topology": model.topology, "face_features": str(njf_inputs.FACE_FEATURES)}
+    meta["content_sha256"] = njf_checkpoint.content_hash(tensors, meta)
     save_file(tensors, tmp_path / "v1.safetensors", metadata=meta)
-    loaded = njf.load_checkpoint(tmp_path / "v1.safetensors", sphere)
+    loaded = njf_checkpoint.load_checkpoint(tmp_path / "v1.safetensors", sphere)
     assert loaded.n_pose_features == 0
     for a, b in zip(njf.predict(model, sphere, samples), njf.predict(loaded, sphere, samples)):
         np.testing.assert_array_equal(a, b)
     meta["format_version"] = "3"
-    meta["content_sha256"] = njf._content_hash(tensors, meta)
+    meta["content_sha256"] = njf_checkpoint.content_hash(tensors, meta)
     save_file(tensors, tmp_path / "v3.safetensors", metadata=meta)
-    with pytest.raises(njf.NJFCheckpointError, match="format '3'"):
-        njf.load_checkpoint(tmp_path / "v3.safetensors", sphere)
+    with pytest.raises(njf_checkpoint.NJFCheckpointError, match="format '3'"):
+        njf_checkpoint.load_checkpoint(tmp_path / "v3.safetensors", sphere)

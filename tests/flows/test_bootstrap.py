@@ -217,6 +217,20 @@ def test_bliss_register_writes_the_output_contract(bootstrapped, tmp_path, api_u
     assert not (out / "broken.canonical.ply").exists()
 
 
+def test_a_round_in_plain_python_gives_the_tables_of_the_flow(bootstrapped, tiny_workspace, tmp_path):
+    """run_round (no Prefect, a thread pool as its map) and the round flow: the same round 1, to the bit."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from bliss_core.models import ModelCache
+    from bliss_core.round import run_round
+
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "plain")
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        row = run_round(ws, 1, TEST_CONFIG, map_fn=pool.map, models=ModelCache())
+    assert row["round"] == 1 and (ws / "reports" / "round-001.md").is_file()
+    assert_same_tables(read_tables(ws), _round(read_tables(bootstrapped[0]), 1))
+
+
 def test_dask_runner_gives_the_same_tables_as_the_thread_pool(bootstrapped, tiny_workspace, tmp_path):
     from flows import bootstrap
 

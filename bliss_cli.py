@@ -413,12 +413,25 @@ def _config_flags(q) -> None:
     q.add_argument("--template", help="template .npz (default: anny-7k under the data root)")
 
 
-def _inbox_flags(q) -> None:
+def _ingest_flags(q) -> None:
+    """The flags of the commands that run the ingest flow (inbox, serve): the inbox's and a round's."""
     q.add_argument("--settle", type=float, default=10.0, metavar="SECONDS",
                    help="a file counts as complete once unmodified this long (default 10); files named "
                         "*.part, *.tmp, *.partial, *.crdownload or .* are always left alone")
     q.add_argument("--round-at", type=int, default=10, metavar="N",
                    help="start a round once N new scans are pending (default 10; 0: never)")
+    _config_flags(q)
+
+
+def _command(sub, name: str, func, help: str, description: str | None = None, *, workspace: bool = True,
+             **defaults) -> argparse.ArgumentParser:
+    """The parser of command `name`: its one-line `help` (in `bliss --help`), its `description` (default: the
+    help), a WORKSPACE argument unless `workspace` is false, and `func` (plus `defaults`) as what it runs."""
+    q = sub.add_parser(name, help=help, description=description or help)
+    if workspace:
+        q.add_argument("workspace")
+    q.set_defaults(func=func, **defaults)
+    return q
 
 
 def _add_template(sub) -> None:
@@ -439,59 +452,46 @@ def _add_template(sub) -> None:
 
 
 def _add_init(sub) -> None:
-    i = sub.add_parser("init", help="create an empty workspace folder",
-                       description="create an empty workspace folder")
-    i.add_argument("workspace")
-    i.set_defaults(func=cmd_init)
+    _command(sub, "init", cmd_init, "create an empty workspace folder")
 
 
 def _add_synth(sub) -> None:
-    s = sub.add_parser("synth", help="generate a synthetic scan collection with ground truth",
-                       description="generate a synthetic scan collection with ground truth into a workspace "
-                                     "(deterministic for a seed; resumes where it stopped)")
-    s.add_argument("workspace")
+    s = _command(sub, "synth", cmd_synth, "generate a synthetic scan collection with ground truth",
+                 "Generate a synthetic scan collection with ground truth into a workspace (deterministic for a "
+                 "seed; resumes where it stopped).")
     s.add_argument("--preset", choices=["tiny", "small", "paper"], default="small",
                    help="tiny: 26 scans of 20k points (tests); small: 20/20/30/100 (demo); "
                         "paper: 100/100/229/800 (the paper's protocol)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.set_defaults(func=cmd_synth)
 
 
 def _add_ingest(sub) -> None:
-    g = sub.add_parser("ingest", help="validate scan files and bring them into a workspace",
-                       description="validate scan files and bring them into a workspace; bad files are "
-                                      "quarantined with their reason, never deleted")
-    g.add_argument("workspace")
+    g = _command(sub, "ingest", cmd_ingest, "validate scan files and bring them into a workspace",
+                 "Validate scan files and bring them into a workspace; bad files are quarantined with their "
+                 "reason, never deleted.")
     g.add_argument("files", nargs="*", help=f"scan files ({SCAN_TYPES}); default: the inbox")
     g.add_argument("--split", default="unregistered")
     g.add_argument("--units", choices=["m", "mm"], help="override unit detection")
     g.add_argument("--up-axis", choices=["y", "z"], help="override up-axis detection")
     g.add_argument("--copy", action="store_true", help="copy instead of moving the files")
-    g.set_defaults(func=cmd_ingest)
 
 
 def _add_scans(sub) -> None:
-    c = sub.add_parser("scans", help="summarize a workspace's scans table",
-                       description="summarize a workspace's scans table")
-    c.add_argument("workspace")
-    c.set_defaults(func=cmd_scans)
+    _command(sub, "scans", cmd_scans, "summarize a workspace's scans table")
 
 
 def _add_bootstrap(sub, name: str = "bootstrap") -> None:
-    r = sub.add_parser(name, help="run BLiSS rounds on a workspace (resumable)" if name == "bootstrap"
-                       else "same as bootstrap",
-                       description="Run BLiSS rounds (PCA rebuild, deformer retrain, register, score, threshold, "
-                                   "accept) until the workspace has --rounds rounds, nothing is pending, or a "
-                                   "round accepts nothing. Completed rounds are kept; an interrupted round is "
-                                   "finished, reusing what it computed. Results: WORKSPACE/tables (scores, "
-                                   "candidates, registrations, rounds, evaluations), WORKSPACE/rounds/NNN (models), "
-                                   "WORKSPACE/reports; progress and artifacts in the Prefect UI when "
-                                   "PREFECT_API_URL points at a server.")
-    r.add_argument("workspace")
+    r = _command(sub, name, cmd_bootstrap,
+                 "run BLiSS rounds on a workspace (resumable)" if name == "bootstrap" else "same as bootstrap",
+                 "Run BLiSS rounds (PCA rebuild, deformer retrain, register, score, threshold, accept) until the "
+                 "workspace has --rounds rounds, nothing is pending, or a round accepts nothing. Completed rounds are "
+                 "kept; an interrupted round is finished, reusing what it computed. Results: WORKSPACE/tables "
+                 "(scores, candidates, registrations, rounds, evaluations), WORKSPACE/rounds/NNN (models), "
+                 "WORKSPACE/reports; progress and artifacts in the Prefect UI when PREFECT_API_URL points at a "
+                 "server.")
     r.add_argument("--rounds", type=int, help="total rounds the workspace should have (default 3)")
     _config_flags(r)
-    r.set_defaults(func=cmd_bootstrap)
 
 
 def _add_run(sub) -> None:
@@ -499,60 +499,50 @@ def _add_run(sub) -> None:
 
 
 def _add_register(sub) -> None:
-    rg = sub.add_parser("register", help="register scan files with a trained round's model",
-                        description=f"Register scan files ({SCAN_TYPES}; metres or millimetres) "
-                                    "with the latest (or --round) completed round's model. Writes "
-                                    "DIR/<stem>.canonical.ply and DIR/<stem>.posed.ply (template topology and vertex "
-                                    "order; the posed one overlays the scan in its own frame, in metres) and "
-                                    "DIR/registrations.parquet (betas, pose, Chamfer, status and reason per scan). "
-                                    "Exit status 3 when some scan could not be registered.")
-    rg.add_argument("workspace")
+    rg = _command(sub, "register", cmd_register, "register scan files with a trained round's model",
+                  f"Register scan files ({SCAN_TYPES}; metres or millimetres) with the latest (or --round) "
+                  "completed round's model. Writes DIR/<stem>.canonical.ply and DIR/<stem>.posed.ply (template "
+                  "topology and vertex order; the posed one overlays the scan in its own frame, in metres) and "
+                  "DIR/registrations.parquet (betas, pose, Chamfer, status and reason per scan). Exit status 3 when "
+                  "some scan could not be registered.")
     rg.add_argument("scans", nargs="+", help="scan files")
     rg.add_argument("--out", required=True, help="output folder DIR")
     rg.add_argument("--round", type=int, help="round whose model to use (default: the latest completed)")
     rg.add_argument("--units", choices=["m", "mm"], help="override unit detection")
     rg.add_argument("--up-axis", choices=["y", "z"], help="override up-axis detection")
-    rg.set_defaults(func=cmd_register)
 
 
 def _add_evaluate(sub) -> None:
-    ev = sub.add_parser("evaluate", help="v2v / v2p of a round's model on the eval split",
-                       description="v2v / v2p of PCA only and PCA + deformer on the held-out eval split")
-    ev.add_argument("workspace")
+    ev = _command(sub, "evaluate", cmd_evaluate, "v2v / v2p of a round's model on the eval split",
+                  "v2v / v2p (cm) of PCA only and PCA + deformer on the held-out eval split.")
     ev.add_argument("--round", type=int, help="round to evaluate (default: the latest completed)")
-    ev.set_defaults(func=cmd_evaluate)
 
 
 def _add_demo(sub) -> None:
-    dm = sub.add_parser("demo", help="synthesize the demo collection and bootstrap it",
-                        description="The whole pipeline on a synthetic collection: build the template if needed, "
-                                    "synthesize a collection (resumable), run BLiSS rounds with the embedded Prefect "
-                                    "default (no server to start), and print the rounds table and where the "
-                                    "tables, models and reports are. Rerunning resumes where it stopped.")
+    dm = _command(sub, "demo", cmd_demo, "synthesize the demo collection and bootstrap it",
+                  "The whole pipeline on a synthetic collection: build the template if needed, synthesize a "
+                  "collection (resumable), run BLiSS rounds with the embedded Prefect default (no server to start), "
+                  "and print the rounds table and where the tables, models and reports are. Rerunning resumes where "
+                  "it stopped.", workspace=False)
     dm.add_argument("--workspace", help="where (default: DATA_ROOT/demo)")
     dm.add_argument("--preset", choices=["tiny", "small", "paper"], default="small")
     dm.add_argument("--seed", type=int, default=0)
     dm.add_argument("--rounds", type=int, help="total rounds (default 3)")
     dm.add_argument("--quiet", action="store_true", help="no progress bar while synthesizing")
     _config_flags(dm)
-    dm.set_defaults(func=cmd_demo)
 
 
 def _add_status(sub) -> None:
-    st = sub.add_parser("status", help="rounds, counts and latest figures of a workspace",
-                       description="rounds, counts and the latest figures of a workspace")
-    st.add_argument("workspace")
-    st.set_defaults(func=cmd_status)
+    _command(sub, "status", cmd_status, "rounds, counts and latest figures of a workspace")
 
 
 def _add_benchmark(sub) -> None:
-    bm = sub.add_parser("benchmark", help="the paper's protocol on a synthetic collection",
-                        description="Run the benchmark arms (BLiSS PCA + NJF, PCA only, FULL ANNOTATION, the two "
-                                    "non-rigid baselines, label efficiency), each in its own workspace under "
-                                    "WORKSPACE/reports/benchmark/arms (resumable; finished arms are skipped), then "
-                                    "write report.md with PNG figures and Parquet tables beside it. Without "
-                                    "--workspace, DATA_ROOT/benchmark-SCALE (synthesized with the scale's preset "
-                                    "when missing). See docs/BENCHMARKS.md.")
+    bm = _command(sub, "benchmark", cmd_benchmark, "the paper's protocol on a synthetic collection",
+                  "Run the benchmark arms (BLiSS PCA + NJF, PCA only, FULL ANNOTATION, the two non-rigid baselines, "
+                  "label efficiency), each in its own workspace under WORKSPACE/reports/benchmark/arms (resumable; "
+                  "finished arms are skipped), then write report.md with PNG figures and Parquet tables beside it. "
+                  "Without --workspace, DATA_ROOT/benchmark-SCALE (synthesized with the scale's preset when "
+                  "missing). See docs/BENCHMARKS.md.", workspace=False)
     bm.add_argument("--scale", choices=["tiny", "small", "paper"], default="small",
                     help="tiny: tests (minutes); small: the demo preset (about an hour on 2 cores); paper: the "
                          "paper's protocol (hours)")
@@ -566,42 +556,35 @@ def _add_benchmark(sub) -> None:
     bm.add_argument("--template", help="template .npz (default: anny-7k under the data root)")
     bm.add_argument("--yes-paper", action="store_true", help="confirm a paper-scale run (hours)")
     bm.add_argument("--quiet", action="store_true", help="no progress bar while synthesizing")
-    bm.set_defaults(func=cmd_benchmark)
 
 
 def _add_inbox(sub) -> None:
-    ib = sub.add_parser("inbox", help="run the ingest flow once on the workspace's inbox",
-                        description="The ingest flow once (what `bliss serve` runs on a schedule): every complete "
-                                    "inbox file is validated and moved into scans/ or quarantine/, recorded in the "
-                                    "scans table, registered with the latest round's model, and a round runs when "
-                                    "at least --round-at new scans are pending.")
-    ib.add_argument("workspace")
-    _inbox_flags(ib)
-    _config_flags(ib)
-    ib.set_defaults(func=cmd_inbox, rounds=None)
+    ib = _command(sub, "inbox", cmd_inbox, "run the ingest flow once on the workspace's inbox",
+                  "The ingest flow once (what `bliss serve` runs on a schedule): every complete inbox file is "
+                  "validated and moved into scans/ or quarantine/, recorded in the scans table, registered with the "
+                  "latest round's model, and a round runs when at least --round-at new scans are pending.",
+                  rounds=None)
+    _ingest_flags(ib)
 
 
 def _add_serve(sub) -> None:
-    sv = sub.add_parser("serve", help="serve the ingest and next-round deployments",
-                        description="Serve two Prefect deployments until SIGTERM / Ctrl-C: ingest/NAME (the inbox "
-                                    "ingest every --interval seconds, one run at a time) and next-round/NAME (one more "
-                                    "round on --round-cron, or when the ingest triggers it). Needs a Prefect server: "
-                                    "`bliss server`, then PREFECT_API_URL=http://127.0.0.1:4200/api.")
-    sv.add_argument("workspace")
+    sv = _command(sub, "serve", cmd_serve, "serve the ingest and next-round deployments",
+                  "Serve two Prefect deployments until SIGTERM / Ctrl-C: ingest/NAME (the inbox ingest every "
+                  "--interval seconds, one run at a time) and next-round/NAME (one more round on --round-cron, or "
+                  "when the ingest triggers it). Needs a Prefect server: `bliss server`, then "
+                  "PREFECT_API_URL=http://127.0.0.1:4200/api.", rounds=None)
     sv.add_argument("--name", help="deployment name (default: the workspace folder's name)")
     sv.add_argument("--interval", type=float, default=60.0, metavar="SECONDS", help="ingest interval (default 60)")
     sv.add_argument("--round-cron", default="0 2 * * *", metavar="CRON",
                     help="cron of the round deployment (default '0 2 * * *'; 'none': no schedule)")
-    _inbox_flags(sv)
-    _config_flags(sv)
-    sv.set_defaults(func=cmd_serve, rounds=None)
+    _ingest_flags(sv)
 
 
 def _add_server(sub) -> None:
-    se = sub.add_parser("server", help="start a local Prefect server with the UI",
-                        description="Run `prefect server start` with the settings this pipeline needs: the UI on "
-                                    "http://HOST:PORT, SQLite in $PREFECT_HOME or PostgreSQL with --database-url, basic "
-                                    "auth with --auth (required when HOST is not a loopback address), no telemetry.")
+    se = _command(sub, "server", cmd_server, "start a local Prefect server with the UI",
+                  "Run `prefect server start` with the settings this pipeline needs: the UI on http://HOST:PORT, "
+                  "SQLite in $PREFECT_HOME or PostgreSQL with --database-url, basic auth with --auth (required when "
+                  "HOST is not a loopback address), no telemetry.", workspace=False)
     se.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1; 0.0.0.0 needs --auth)")
     se.add_argument("--port", type=int, default=4200)
     se.add_argument("--database-url", help="postgresql+asyncpg://USER:PASSWORD@HOST:5432/DB (default: "
@@ -609,7 +592,6 @@ def _add_server(sub) -> None:
     se.add_argument("--auth", metavar="USER:PASSWORD", help="basic auth string (default: "
                                                             "$PREFECT_SERVER_API_AUTH_STRING)")
     se.add_argument("--ui-api-url", help="API URL as the browser reaches it (default http://HOST:PORT/api)")
-    se.set_defaults(func=cmd_server)
 
 
 class _OneLineCommands(argparse.HelpFormatter):

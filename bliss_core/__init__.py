@@ -3,7 +3,7 @@
 Modules, one concept each:
 - body model: `template` (the template, skeleton, skinning, joint regressor), `template_build` (anny-7k from
   Anny), `anny_body` (the only module that imports anny), `skinning` (forward kinematics, LBS, inverse LBS);
-- data: `scanner` (the virtual 4-tower body scanner), `synth` (synthetic collections), `scan_io` (reading and
+- data: `scanner` (the virtual 4-tower body scanner; `scanner_config` its settings), `synth` (synthetic collections), `scan_io` (reading and
   validating scans), `workspace` (the folder contract and ingest), `tables` (every Parquet schema, atomic writes);
 - the method: `chamfer` and `metrics`, `shape_space` (PCA), `fit` (the projection g(S)), `poisson` (the Poisson
   system), the NJF deformation network f (`njf_config` its settings, `njf_inputs` its per-face features,

@@ -18,8 +18,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["markdown_table", "render_error_maps", "render_histogram_png", "render_histograms", "render_lines",
-           "render_shape_modes", "write_mesh_ply"]
+__all__ = ["machine_info", "markdown_table", "render_error_maps", "render_histogram_png", "render_histograms",
+           "render_lines", "render_scans_png", "render_shape_modes", "write_round_report", "write_mesh_ply"]
 
 
 def _figure(width: float, height: float):
@@ -296,3 +296,52 @@ def machine_info(project_root: Path | None = None) -> dict:
                 python=platform.python_version(), torch=torch.__version__,
                 commit=(commit + (" (with uncommitted changes)" if dirty else "")) or "unknown",
                 date=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+
+
+def render_scans_png(scans, path, *, color_by: str = "depth", max_points: int = 20_000, point_size: float = 0.3,
+                     panel_inches: tuple[float, float] = (3.0, 5.0), dpi: int = 110) -> Path:
+    """Draw a few scans side by side, front view (x right, z up, seen from -y), and save a PNG.
+
+    scans: list of (points (P,3), title) or (points, title, head_ids (P,)). color_by: "depth" (y, nearer
+    points drawn on top) or "head" (needs head_ids). Each scan is thinned to max_points by a regular stride.
+    Returns the path written.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from bliss_core.errors import ConfigError
+
+    if color_by not in ("depth", "head"):
+        raise ConfigError(f"render_scans_png: color_by must be 'depth' or 'head', got {color_by!r}")
+    if not scans:
+        raise ConfigError("render_scans_png: no scans to draw")
+    fig = Figure(figsize=(panel_inches[0] * len(scans), panel_inches[1]), dpi=dpi)
+    FigureCanvasAgg(fig)
+    for i, item in enumerate(scans):
+        _draw_panel(fig.add_subplot(1, len(scans), i + 1), item, color_by, max_points, point_size)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+def _draw_panel(ax, item, color_by, max_points, point_size):
+    from bliss_core.errors import ConfigError
+
+    points, title, head_ids = (tuple(item) + (None,))[:3]
+    points = np.asarray(points)
+    index = np.unique(np.linspace(0, len(points) - 1, min(max_points, len(points))).astype(np.int64))
+    if color_by == "head":
+        if head_ids is None:
+            raise ConfigError(f"render_scans_png: color_by='head' needs (points, title, head_ids) for {title!r}")
+        colour, cmap = np.asarray(head_ids)[index], "tab20"
+    else:
+        index = index[np.argsort(-points[index, 1], kind="stable")]  # far (large y) first, near on top
+        colour, cmap = points[index, 1], "viridis_r"
+    p = points[index]
+    ax.scatter(p[:, 0], p[:, 2], c=colour, s=point_size, cmap=cmap, linewidths=0, rasterized=True)
+    ax.set_aspect("equal")
+    ax.set_title(f"{title}\n{len(points):,} points", fontsize=8)
+    ax.set_xlabel("x (m)", fontsize=7)
+    ax.set_ylabel("z (m)", fontsize=7)
+    ax.tick_params(labelsize=6)

@@ -139,14 +139,19 @@ def sha256_arrays(*arrays) -> str:
     return h.hexdigest()[:16]
 
 
+def _required_json(path: Path, missing: str) -> dict:
+    """The JSON object at `path`; WorkspaceError(`missing`) when the file does not exist."""
+    info = read_json(path)
+    if info is None:
+        raise WorkspaceError(missing)
+    return info
+
+
 def round_info(ws, number: int) -> dict:
     """round.json of a started round (raises WorkspaceError when the round was never started)."""
-    paths = RoundPaths.of(ws, number)
-    info = read_json(paths.info)
-    if info is None:
-        raise WorkspaceError(f"round {number} of {ws.root} was never started (no {paths.info}); "
-                             "run the round (bliss bootstrap) first")
-    return info
+    path = RoundPaths.of(ws, number).info
+    return _required_json(path, f"round {number} of {ws.root} was never started (no {path}); run the round "
+                                "(bliss bootstrap) first")
 
 
 def round_config(ws, number: int):
@@ -159,9 +164,6 @@ def round_config(ws, number: int):
 def stored_model(ws, number: int) -> dict:
     """model.json of a round whose models are trained (raises WorkspaceError otherwise): round, pca_version,
     njf_version (None when the round's deformer trains nothing), config_digest, model_version."""
-    paths = RoundPaths.of(ws, number)
-    info = read_json(paths.model)
-    if info is None:
-        raise WorkspaceError(f"round {number} of {ws.root} has no trained model yet (no {paths.model}); "
-                             "run or finish the round first")
-    return info
+    path = RoundPaths.of(ws, number).model
+    return _required_json(path, f"round {number} of {ws.root} has no trained model yet (no {path}); run or "
+                                "finish the round first")

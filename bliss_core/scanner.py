@@ -19,6 +19,8 @@ surface point keeps its ground truth: hit triangle, barycentric coordinates of t
 normal, head id. All randomness comes from the caller's generator; open3d ray casting is deterministic, so the
 same seed gives the same scan whatever the thread count.
 
+Its settings are `scanner_config.ScannerConfig`; `report.render_scans_png` draws scans.
+
 Dimension letters: V vertices, F faces, P scan points, H heads, N rays.
 """
 
@@ -27,186 +29,16 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import open3d as o3d
 
-from bliss_core.errors import ConfigError
+from bliss_core.scanner_config import STEP_LIMITS_DEG, ScannerConfig
 
-__all__ = [
-    "ScannerConfig",
-    "ScanResult",
-    "SCANNER_PRESETS",
-    "head_poses",
-    "scan_mesh",
-    "render_scans_png",
-]
+__all__ = ["ScanResult", "head_poses", "scan_mesh"]
 
 _PILOT_STEP_DEG = 1.0  # angular step of the cheap pilot pass that picks the real resolution
-_STEP_LIMITS_DEG = (0.01, 2.0)  # the automatic resolution is clipped to this range
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Configuration
-# --------------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ScannerConfig:
-    """Every setting of the virtual scanner. Validated on construction (ConfigError).
-
-    Ranges are (low, high) pairs; a scan draws its value uniformly in the range.
-    """
-
-    #: Number of points the scan aims at (outliers included); the result is within a few % of it.
-    target_points: int = 100_000
-    #: Azimuths of the towers around the body axis, degrees, counter-clockwise from +x.
-    tower_azimuths_deg: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
-    #: Horizontal distance from the body axis (x=y=0) to each tower, metres.
-    tower_radius_m: float = 1.4
-    #: Heads per tower, evenly spaced over `head_height_range_m`.
-    heads_per_tower: int = 8
-    #: Height of the lowest and highest head, metres. No head below the floor (low >= 0) or far above a head.
-    head_height_range_m: tuple[float, float] = (0.05, 2.0)
-    #: Pitch of the end heads towards the body's mid-height, degrees (the middle heads look horizontally;
-    #: the pitch varies linearly with height: the top head looks down by this much, the bottom one up).
-    head_tilt_deg: float = 10.0
-    #: Horizontal and vertical field of view of each head, degrees (80 covers an A-posed body from a diagonal
-    #: tower: the nearer hand is ~25 degrees off axis; 30 makes neighbouring heads overlap ~2.7 times).
-    fov_deg: tuple[float, float] = (80.0, 30.0)
-    #: Angular step of each head's ray grid, degrees. None: chosen per scan from a coarse pilot pass so that
-    #: the expected number of returns surviving dropout and density is `oversample` x target (the raw hit
-    #: count then lands at about 2-3 x target).
-    angular_step_deg: float | None = None
-    #: Expected survivors / target points when `angular_step_deg` is None (margin for the final subsampling).
-    oversample: float = 1.3
-    #: Depth noise sigma range, millimetres, applied along the ray direction.
-    noise_mm: tuple[float, float] = (2.0, 5.0)
-    #: Incidence angle (ray vs surface normal, degrees) below which every return is kept.
-    incidence_full_deg: float = 55.0
-    #: Incidence angle (degrees) past which no return is kept; keep probability is linear in between.
-    incidence_max_deg: float = 80.0
-    #: Range of the per-head gain (a multiplicative keep probability drawn once per head per scan).
-    head_gain_range: tuple[float, float] = (0.7, 1.0)
-    #: Depth of the smooth density field: its keep probability spans [1 - depth, 1].
-    density_depth: float = 0.5
-    #: Number of random plane waves summed to make the smooth density field.
-    density_terms: int = 4
-    #: Wavelength range of those waves, metres.
-    density_wavelength_m: tuple[float, float] = (0.3, 1.0)
-    #: Fraction of target points that are outliers uniform in the scan's bounding box.
-    outlier_uniform_fraction: float = 0.003
-    #: Fraction of target points that are outliers in clusters near the surface.
-    outlier_cluster_fraction: float = 0.002
-    #: Points per outlier cluster.
-    outlier_cluster_size: int = 20
-    #: Range of the offset of clustered outliers along the outward surface normal, metres.
-    outlier_offset_m: tuple[float, float] = (0.01, 0.05)
-    #: Tangential spread (sigma) of a cluster, metres.
-    outlier_cluster_spread_m: float = 0.01
-    #: Mean number of missing patches per scan (Poisson).
-    patch_rate: float = 2.0
-    #: Radius range of a missing patch, metres.
-    patch_radius_m: tuple[float, float] = (0.03, 0.08)
-    #: Points with z below this height (metres) are removed, outliers included.
-    floor_cut_m: float = 0.005
-
-    def __post_init__(self):
-        for name in _RANGE_FIELDS:  # accept lists, store tuples of floats (hashable, frozen)
-            object.__setattr__(self, name, _as_float_tuple(name, getattr(self, name)))
-        object.__setattr__(self, "tower_azimuths_deg", _as_float_tuple(
-            "tower_azimuths_deg", self.tower_azimuths_deg, length=None))
-        for check in _CHECKS:
-            check(self)
-
-    @classmethod
-    def preset(cls, name: str, **overrides) -> "ScannerConfig":
-        """The named preset ("tiny": 20k points, for tests; "default": 100k), with field overrides."""
-        if name not in SCANNER_PRESETS:
-            raise ConfigError(f"unknown scanner preset {name!r}; choose one of {sorted(SCANNER_PRESETS)}")
-        return dataclasses.replace(SCANNER_PRESETS[name], **overrides)
-
-    @property
-    def n_heads(self) -> int:
-        return len(self.tower_azimuths_deg) * self.heads_per_tower
-
-
-_RANGE_FIELDS = ("head_height_range_m", "fov_deg", "noise_mm", "head_gain_range", "density_wavelength_m",
-                 "outlier_offset_m", "patch_radius_m")
-
-
-def _as_float_tuple(name, value, length=2):
-    try:
-        out = tuple(float(x) for x in value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"scanner config: {name} must be a sequence of numbers, got {value!r}") from None
-    if (length is not None and len(out) != length) or not out:
-        raise ConfigError(f"scanner config: {name} must have {length or 'at least 1'} values, got {value!r}")
-    if not all(math.isfinite(x) for x in out):
-        raise ConfigError(f"scanner config: {name} must be finite, got {value!r}")
-    return out
-
-
-def _require(ok: bool, message: str):
-    if not ok:
-        raise ConfigError(f"scanner config: {message}")
-
-
-def _check_range(cfg, name, lo, hi):
-    low, high = getattr(cfg, name)
-    _require(lo <= low <= high <= hi, f"{name} must be (low, high) with {lo} <= low <= high <= {hi}, "
-                                      f"got {(low, high)}")
-
-
-def _check_counts(cfg):
-    _require(isinstance(cfg.target_points, int) and 100 <= cfg.target_points <= 10_000_000,
-             f"target_points must be an int in [100, 10,000,000], got {cfg.target_points!r}")
-    _require(isinstance(cfg.heads_per_tower, int) and 1 <= cfg.heads_per_tower <= 64,
-             f"heads_per_tower must be an int in [1, 64], got {cfg.heads_per_tower!r}")
-    _require(isinstance(cfg.density_terms, int) and 1 <= cfg.density_terms <= 32,
-             f"density_terms must be an int in [1, 32], got {cfg.density_terms!r}")
-    _require(isinstance(cfg.outlier_cluster_size, int) and cfg.outlier_cluster_size >= 1,
-             f"outlier_cluster_size must be a positive int, got {cfg.outlier_cluster_size!r}")
-
-
-def _check_geometry(cfg):
-    _require(0.3 <= cfg.tower_radius_m <= 10.0, f"tower_radius_m must be in [0.3, 10] m, got {cfg.tower_radius_m}")
-    _check_range(cfg, "head_height_range_m", 0.0, 3.0)  # no head below the floor
-    _require(0.0 <= cfg.head_tilt_deg <= 45.0, f"head_tilt_deg must be in [0, 45], got {cfg.head_tilt_deg}")
-    h, v = cfg.fov_deg
-    _require(0 < h < 180 and 0 < v < 180, f"fov_deg must be two angles in (0, 180) degrees, got {cfg.fov_deg}")
-    step = cfg.angular_step_deg
-    _require(step is None or _STEP_LIMITS_DEG[0] <= step <= _STEP_LIMITS_DEG[1],
-             f"angular_step_deg must be None (automatic) or in {_STEP_LIMITS_DEG} degrees, got {step!r}")
-    _require(1.0 <= cfg.oversample <= 10.0, f"oversample must be in [1, 10], got {cfg.oversample}")
-
-
-def _check_effects(cfg):
-    _check_range(cfg, "noise_mm", 0.0, 100.0)
-    _require(0.0 <= cfg.incidence_full_deg < cfg.incidence_max_deg <= 90.0,
-             "incidence angles must satisfy 0 <= incidence_full_deg < incidence_max_deg <= 90, got "
-             f"{cfg.incidence_full_deg} and {cfg.incidence_max_deg}")
-    _check_range(cfg, "head_gain_range", 1e-3, 1.0)
-    _require(0.0 <= cfg.density_depth < 1.0, f"density_depth must be in [0, 1), got {cfg.density_depth}")
-    _check_range(cfg, "density_wavelength_m", 0.01, 100.0)
-    for name in ("outlier_uniform_fraction", "outlier_cluster_fraction"):
-        _require(0.0 <= getattr(cfg, name) <= 0.1, f"{name} must be in [0, 0.1], got {getattr(cfg, name)}")
-    _check_range(cfg, "outlier_offset_m", 0.0, 1.0)
-    _require(0.0 <= cfg.outlier_cluster_spread_m <= 1.0,
-             f"outlier_cluster_spread_m must be in [0, 1] m, got {cfg.outlier_cluster_spread_m}")
-    _require(0.0 <= cfg.patch_rate <= 100.0, f"patch_rate must be in [0, 100], got {cfg.patch_rate}")
-    _check_range(cfg, "patch_radius_m", 0.0, 1.0)
-    _require(0.0 <= cfg.floor_cut_m <= 0.5, f"floor_cut_m must be in [0, 0.5] m, got {cfg.floor_cut_m}")
-
-
-_CHECKS = (_check_counts, _check_geometry, _check_effects)
-
-SCANNER_PRESETS: dict[str, ScannerConfig] = {
-    "tiny": ScannerConfig(target_points=20_000),
-    "default": ScannerConfig(),
-}
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -476,7 +308,7 @@ def _auto_step(scene, config, gains, field, n_surface: int, threads: int) -> flo
         raise ValueError("scan_mesh: the mesh is not visible from the scanner heads; it must stand on the floor "
                          "z=0 near the axis x=y=0, z up, in metres")
     step = _PILOT_STEP_DEG * math.sqrt(expected / (config.oversample * n_surface))
-    return float(np.clip(step, *_STEP_LIMITS_DEG))
+    return float(np.clip(step, *STEP_LIMITS_DEG))
 
 
 def scan_mesh(verts, faces, config: ScannerConfig, rng: np.random.Generator, *, threads: int = 1) -> ScanResult:
@@ -525,53 +357,3 @@ def _result(scan: _Points, config, sigma, step, n_rays, n_raw_hits) -> ScanResul
         a.setflags(write=False)
     return ScanResult(**arrays, config=config, noise_sigma_m=float(sigma), angular_step_deg=float(step),
                       n_rays=int(n_rays), n_raw_hits=int(n_raw_hits))
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Picture
-# --------------------------------------------------------------------------------------------------------------
-
-
-def render_scans_png(scans, path, *, color_by: str = "depth", max_points: int = 20_000, point_size: float = 0.3,
-                     panel_inches: tuple[float, float] = (3.0, 5.0), dpi: int = 110) -> Path:
-    """Draw a few scans side by side, front view (x right, z up, seen from -y), and save a PNG.
-
-    scans: list of (points (P,3), title) or (points, title, head_ids (P,)). color_by: "depth" (y, nearer
-    points drawn on top) or "head" (needs head_ids). Each scan is thinned to max_points by a regular stride.
-    Returns the path written.
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    if color_by not in ("depth", "head"):
-        raise ConfigError(f"render_scans_png: color_by must be 'depth' or 'head', got {color_by!r}")
-    if not scans:
-        raise ConfigError("render_scans_png: no scans to draw")
-    fig = Figure(figsize=(panel_inches[0] * len(scans), panel_inches[1]), dpi=dpi)
-    FigureCanvasAgg(fig)
-    for i, item in enumerate(scans):
-        _draw_panel(fig.add_subplot(1, len(scans), i + 1), item, color_by, max_points, point_size)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
-
-
-def _draw_panel(ax, item, color_by, max_points, point_size):
-    points, title, head_ids = (tuple(item) + (None,))[:3]
-    points = np.asarray(points)
-    index = np.unique(np.linspace(0, len(points) - 1, min(max_points, len(points))).astype(np.int64))
-    if color_by == "head":
-        if head_ids is None:
-            raise ConfigError(f"render_scans_png: color_by='head' needs (points, title, head_ids) for {title!r}")
-        colour, cmap = np.asarray(head_ids)[index], "tab20"
-    else:
-        index = index[np.argsort(-points[index, 1], kind="stable")]  # far (large y) first, near on top
-        colour, cmap = points[index, 1], "viridis_r"
-    p = points[index]
-    ax.scatter(p[:, 0], p[:, 2], c=colour, s=point_size, cmap=cmap, linewidths=0, rasterized=True)
-    ax.set_aspect("equal")
-    ax.set_title(f"{title}\n{len(points):,} points", fontsize=8)
-    ax.set_xlabel("x (m)", fontsize=7)
-    ax.set_ylabel("z (m)", fontsize=7)
-    ax.tick_params(labelsize=6)

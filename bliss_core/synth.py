@@ -145,7 +145,7 @@ class SynthGenerator:
     def __init__(self, template: Template, preset: SynthPreset, seed: int, scanner_config=None,
                  pose_sampling: PoseSampling = PoseSampling()):
         from bliss_core.anny_body import AnnyBodies
-        from bliss_core.scanner import ScannerConfig
+        from bliss_core.scanner_config import ScannerConfig
         from bliss_core.template_build import body_component
 
         self.template, self.preset, self.seed, self.pose_sampling = template, preset, seed, pose_sampling
@@ -207,7 +207,7 @@ def synthesize_collection(root: Path, template: Template, preset_name: str, seed
 
     from bliss_core import tables
     from bliss_core.scan_io import write_point_cloud_ply
-    from bliss_core.scanner import render_scans_png
+    from bliss_core.report import render_scans_png
     from bliss_core.workspace import Workspace, ingest_files
 
     sizes = preset(preset_name)

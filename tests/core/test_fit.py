@@ -9,7 +9,8 @@ from bliss_core import skinning
 from bliss_core.errors import ScanError, TemplateError
 from bliss_core.fit import FIT_BONES, FitConfig, FitModel, facing_candidates, project_scan
 from bliss_core.metrics import v2v_cm
-from bliss_core.scanner import ScannerConfig, scan_mesh
+from bliss_core.scanner import scan_mesh
+from bliss_core.scanner_config import ScannerConfig
 from bliss_core.shape_space import fit_shape_space, reconstruct
 from bliss_core.synth import sample_pose
 

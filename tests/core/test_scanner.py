@@ -8,7 +8,9 @@ import pytest
 import trimesh
 
 from bliss_core.errors import ConfigError
-from bliss_core.scanner import ScannerConfig, head_poses, render_scans_png, scan_mesh
+from bliss_core.report import render_scans_png
+from bliss_core.scanner import head_poses, scan_mesh
+from bliss_core.scanner_config import ScannerConfig
 
 TINY = ScannerConfig.preset("tiny")
 

@@ -48,7 +48,7 @@ def main() -> None:
     from bliss_core import skinning
     from bliss_core.anny_body import AnnyBodies
     from bliss_core.scanner import ScannerConfig, scan_mesh
-    from bliss_core.synth import _global_transforms, sample_pose
+    from bliss_core.synth import global_transforms, sample_pose
     from bliss_core.template_build import body_component
 
     bodies = AnnyBodies()
@@ -61,7 +61,7 @@ def main() -> None:
     for k in range(len(shapes)):
         pose = sample_pose(list(template.bone_names), rng)
         t = time.perf_counter()
-        transforms = _global_transforms(pose, canon["joints"][k], template.parents)
+        transforms = global_transforms(pose, canon["joints"][k], template.parents)
         posed = bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
         anny_s.append(time.perf_counter() - t)
         ours = skinning.pose_verts(template.from_anny @ canon["verts"][k], pose, template.weights,

@@ -37,7 +37,6 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import re  # noqa: E402
 import shutil  # noqa: E402
-import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -46,6 +45,7 @@ from datetime import datetime, timezone  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from benchmarks.common import PROJECT, machine, median  # noqa: E402
+from bliss_core.report import machine_info  # noqa: E402
 
 DATA = PROJECT / "data"
 OUT = DATA / "benchmarks" / "prefect_overhead.json"
@@ -226,11 +226,6 @@ def per_task_run_cost(workers: int, idle_rate: float, sizes=(40, 240)) -> dict:
 # ---- main --------------------------------------------------------------------------------------------------------
 
 
-def commit() -> str:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=PROJECT, capture_output=True,
-                          text=True).stdout.strip()
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", choices=sorted(SOURCES), default="small")
@@ -302,7 +297,7 @@ def main(argv=None) -> int:
     print(f"per task run (no-op tasks, same runner; server counted until it caught up): {1e3 * cost['wall_s']:.1f} ms "
           f"wall, {1e3 * cost['cpu_s']:.1f} ms CPU here + {1e3 * cost['server_cpu_s']:.1f} ms server CPU")
     result = dict(benchmark="bm_round", machine=machine(), date=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                  commit=commit(), preset=args.preset, workspace=str(src), repeats=args.repeats, workers=cfg.workers,
+                  commit=machine_info(PROJECT)["commit"], preset=args.preset, workspace=str(src), repeats=args.repeats, workers=cfg.workers,
                   task_runner=cfg.task_runner, server=server, server_start_s=start["wall_s"],
                   idle_server_cpu_per_s=idle, per_task_run=cost, runs=runs)
     if runs["flow"]:

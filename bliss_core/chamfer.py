@@ -4,11 +4,11 @@ The scan is indexed once (`ScanIndex`: a pykdtree KD-tree over the scan points) 
 (inside a fit, thousands of times). One call of `chamfer` then does:
 
 1. model -> scan: each model vertex queries the static scan tree (V queries).
-2. scan -> model: a small tree is built on the model vertices (V ~ 7k, about 1 ms) and every scan point
+2. scan -> model: a small tree is built on the model vertices (cheap: V ~ 7k) and every scan point
    queries it (P queries). The scan points are stored in a space-filling-curve (Morton) order, computed
-   once at index build, so consecutive queries touch the same tree nodes; on 100k points this makes the
-   query about 1.5x faster than the same query in raw scan order. Per-point results are returned in the
-   caller's original scan order.
+   once at index build, so consecutive queries touch the same tree nodes (faster than raw scan order:
+   docs/BENCHMARKS.md, `benchmarks/bm_chamfer.py`). Per-point results are returned in the caller's original
+   scan order.
 3. chamfer = mean of the two directed means; the scan -> model mean can be trimmed (`trim_fraction`) to
    ignore the farthest scan points, which tolerates outliers (stray points, clutter, a scanner floor).
 
@@ -114,7 +114,7 @@ _omp_lock = threading.Lock()
 _omp_state: dict = {}
 
 
-def _pykdtree_openmp():
+def pykdtree_openmp():
     """The ctypes handle of the OpenMP runtime pykdtree is linked against, or None if not found."""
     with _omp_lock:
         if "lib" in _omp_state:
@@ -157,7 +157,7 @@ def kdtree_threads(threads: int | None):
     if threads is None:
         yield
         return
-    lib = _pykdtree_openmp()
+    lib = pykdtree_openmp()
     if lib is None:
         if not _omp_state.get("warned"):
             _omp_state["warned"] = True
@@ -207,7 +207,7 @@ class ScanIndex:
 
     Args:
         points: (P, 3) scan points in metres (float32 or float64; copied, never modified).
-        leafsize: pykdtree leaf size (16 measured best for 7k-100k points).
+        leafsize: pykdtree leaf size (points per leaf; the default suits 7k-100k points, docs/BENCHMARKS.md).
 
     Raises:
         ScanError: reason "bad_shape", "bad_dtype", "empty" or "non_finite".

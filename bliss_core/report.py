@@ -280,7 +280,8 @@ def machine_info(project_root: Path | None = None) -> dict:
     git commit of `project_root` (default: this project; "with uncommitted changes" when dirty) and the UTC date."""
     import os
     import subprocess
-    from datetime import datetime, timezone
+
+    from bliss_core.round_store import utc_now
 
     root = Path(project_root or Path(__file__).resolve().parents[1])
     try:
@@ -295,7 +296,7 @@ def machine_info(project_root: Path | None = None) -> dict:
     return dict(cpu=cpu_model(), cores=os.cpu_count(), load_average=[round(x, 2) for x in os.getloadavg()],
                 python=platform.python_version(), torch=torch.__version__,
                 commit=(commit + (" (with uncommitted changes)" if dirty else "")) or "unknown",
-                date=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+                date=utc_now())
 
 
 def render_scans_png(scans, path, *, color_by: str = "depth", max_points: int = 20_000, point_size: float = 0.3,

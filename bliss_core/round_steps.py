@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Sequence
 
@@ -23,18 +22,13 @@ from bliss_core.errors import ConfigError, WorkspaceError
 from bliss_core.models import model_version, njf_checkpoint_version, template_content_digest
 from bliss_core.plan import RoundPlan, plan_round
 from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
-                                    sha256_arrays, write_json)
+                                    sha256_arrays, utc_now, write_json)
 from bliss_core.selection import usable_pairs
 
 __all__ = ["check_plan", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
-           "start_round", "utc_now"]
+           "start_round"]
 
 _LOG = logging.getLogger("bliss")
-
-
-def utc_now() -> str:
-    """The current UTC time, ISO 8601 to the second (the time stamps of round.json)."""
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 def check_plan(plan: RoundPlan, cfg: BlissConfig, number: int) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -20,7 +21,7 @@ from bliss_core import tables
 from bliss_core.errors import WorkspaceError
 
 __all__ = ["RoundPaths", "load_candidate", "load_npz", "read_json", "round_config", "round_info", "save_npz",
-           "sha256_arrays", "stored_model", "write_json"]
+           "sha256_arrays", "stored_model", "utc_now", "write_json"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,11 @@ class RoundPaths:
 
     def candidate(self, scan_id: str) -> Path:
         return self.dir / "candidates" / f"{scan_id}.npz"
+
+
+def utc_now() -> str:
+    """The current UTC time, ISO 8601 to the second (the time stamps of round.json and of reports)."""
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 def write_json(path: Path, data: Mapping) -> Path:

@@ -16,10 +16,9 @@ Fitting, in numbered steps (`fit_shape_space`), with M = K + 10 working directio
    time); the next step removes that rounding.
 3. top-M eigenvectors of G (ARPACK for M << N, dense LAPACK otherwise).
 4. one float64 subspace iteration Q <- orth(Xc Xc^T Q) (one pass over the data), then Rayleigh-Ritz: the
-   SVD of B = Q^T Xc (M x D) gives exactly orthonormal components and their singular values. Measured
-   against a float64 SVD (N = 1,500, float32 Gram): components agree to ~1e-9 without the iteration and
-   ~1e-11 with it, stddevs to ~1e-15. At full rank (K = N - 1) Q spans all of Xc, so the round trip is
-   exact to float64 rounding.
+   SVD of B = Q^T Xc (M x D) gives exactly orthonormal components and their singular values, to the accuracy
+   of a float64 SVD (the iteration removes the float32 Gram's rounding; figures in docs/BENCHMARKS.md). At
+   full rank (K = N - 1) Q spans all of Xc, so the round trip is exact to float64 rounding.
 5. keep the top K; sign convention: the largest-magnitude entry of each component is positive.
 
 `version` is a content hash (first 16 hex digits of the sha256 of the arrays and n_train): identical spaces

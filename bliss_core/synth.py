@@ -109,7 +109,8 @@ def sample_pose(bone_names, rng: np.random.Generator, p: PoseSampling = PoseSamp
     return skinning.pack_pose(rot, np.zeros(3))
 
 
-def _global_transforms(pose: np.ndarray, joints: np.ndarray, parents) -> np.ndarray:
+def global_transforms(pose: np.ndarray, joints: np.ndarray, parents) -> np.ndarray:
+    """(1, J, 4, 4) world transforms of the bones for a pose vector (J*3 + 3) and canonical joints (J, 3)."""
     import torch
 
     aa, transl = skinning.unpack_pose(torch.as_tensor(pose[None]), len(parents))
@@ -164,7 +165,7 @@ class SynthGenerator:
         for k, i in enumerate(indices):
             rng = np.random.default_rng([self.seed, i])
             pose = sample_pose(list(self.template.bone_names), rng, self.pose_sampling)
-            transforms = _global_transforms(pose, canon["joints"][k], self.template.parents)
+            transforms = global_transforms(pose, canon["joints"][k], self.template.parents)
             posed_anny = self.bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
             shift = place_on_floor(posed_anny, rng, self.pose_sampling.placement_sd_m)
             pose[-3:] += shift  # a root translation moves every bone alike

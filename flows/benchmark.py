@@ -37,8 +37,7 @@ from bliss_core.chamfer import kdtree_threads
 from bliss_core.config import BlissConfig, data_root
 from bliss_core.register import register_points, score_registration
 from bliss_core.report import machine_info
-from bliss_core.round_steps import utc_now
-from bliss_core.round_store import RoundPaths, read_json, write_json
+from bliss_core.round_store import RoundPaths, read_json, utc_now, write_json
 from bliss_core.tables import EVALUATIONS
 from bliss_core.threads import set_compute_threads
 from bliss_core.workspace import Workspace

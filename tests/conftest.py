@@ -12,7 +12,10 @@ import pytest
 PROJECT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("ANNY_CACHE_DIR", str(PROJECT / "data" / "cache" / "anny"))
 os.environ.setdefault("WARP_CACHE_PATH", str(PROJECT / "data" / "cache" / "warp"))
-DATA_ROOT = Path(os.environ.get("BLISS_DATA_DIR", PROJECT / "data"))
+
+from bliss_core.config import data_root  # noqa: E402 - after the cache locations are set
+
+DATA_ROOT = data_root()
 
 
 @pytest.fixture(scope="session")

@@ -155,7 +155,7 @@ def test_thread_count_does_not_change_results():
 
 
 def test_kdtree_threads_sets_and_restores_openmp():
-    lib = ch._pykdtree_openmp()
+    lib = ch.pykdtree_openmp()
     if lib is None:
         pytest.skip("this pykdtree build has no OpenMP runtime")
     before = lib.omp_get_max_threads()

@@ -11,7 +11,7 @@ import trimesh
 
 from bliss_core import skinning
 from bliss_core.errors import TemplateError
-from bliss_core.synth import _global_transforms, sample_pose
+from bliss_core.synth import global_transforms, sample_pose
 from bliss_core.template import load_template, save_template
 from bliss_core.template_build import TemplateBuildConfig, body_component, build_digest, template_path
 
@@ -80,7 +80,7 @@ def test_any_anny_body_in_any_pose_maps_onto_the_anny_surface(template, anny_bod
     rng = np.random.default_rng(0)
     for k in range(3):
         pose = sample_pose(list(template.bone_names), rng)
-        transforms = _global_transforms(pose, canon["joints"][k], template.parents)
+        transforms = global_transforms(pose, canon["joints"][k], template.parents)
         posed = anny_bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
         mapped = template.from_anny @ posed
         d = surface_distance(mapped, posed, anny_bodies.faces)
@@ -125,7 +125,7 @@ def test_lbs_matches_anny_posing_through_from_anny(template, anny_bodies):
     for k in range(4):
         pose = sample_pose(list(template.bone_names), rng)
         pose[-3:] = [0.2, -0.1, 0.95]
-        transforms = _global_transforms(pose, canon["joints"][k], template.parents)
+        transforms = global_transforms(pose, canon["joints"][k], template.parents)
         truth = template.from_anny @ anny_bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
         ours = skinning.pose_verts(template.from_anny @ canon["verts"][k], pose, template.weights,
                                    template.joint_regressor, template.parents)

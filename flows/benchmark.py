@@ -316,6 +316,11 @@ def heat_maps(bench_dir: str, arm_name: str) -> dict:
     return dict(scan_id=scan_id, rounds=done)
 
 
+def _read_peer(path: Path) -> pd.DataFrame:
+    """peer.parquet, its column seconds_njf of older versions read as seconds_deform."""
+    return pd.read_parquet(path).rename(columns={"seconds_njf": "seconds_deform"})
+
+
 @task(name="peer_and_speed", **_NO_CACHE)
 def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_points: int | None,
                    peer_steps: tuple | None = None) -> str:
@@ -336,7 +341,7 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
     evals = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
     ids = sorted(set(evals["scan_id"]))[:n_scans]
     path = bench / "peer.parquet"
-    old = pd.read_parquet(path) if path.is_file() else pd.DataFrame(columns=["scan_id"])
+    old = _read_peer(path) if path.is_file() else pd.DataFrame(columns=["scan_id"])
     rows = old.to_dict("records")
     log = get_run_logger()
     for scan_id in ids:
@@ -504,7 +509,7 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
 
     # peer
     peer_path = bench_dir / "peer.parquet"
-    peer = pd.read_parquet(peer_path) if peer_path.is_file() else pd.DataFrame()
+    peer = _read_peer(peer_path) if peer_path.is_file() else pd.DataFrame()
     if len(peer):
         summary = [dict(method=f"BLiSS PCA + NJF (round {int(peer['round'].iloc[0])})", v2v_cm=peer["bliss_v2v_cm"].mean(),
                         v2p_cm=peer["bliss_v2p_cm"].mean(), posed_v2v_cm=peer["bliss_posed_v2v_cm"].mean(),

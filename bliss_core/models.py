@@ -94,13 +94,20 @@ class ModelCache:
     Keys are contents (template content digest, shape-space version, model version), never file times, so a
     rebuilt file with the same content is a hit and a changed one a miss. Holds the `size` most recent models;
     `clear()` empties it. Pass one instance to the steps of a round; a process-wide one is explicit
-    (tasks.MODELS), never hidden.
+    (tasks.MODELS), never hidden. A copy sent to another process starts empty.
     """
 
     def __init__(self, size: int = 3):
         self.size = size
         self._items: "OrderedDict[tuple, object]" = OrderedDict()
         self._lock = threading.Lock()
+
+    def __getstate__(self) -> dict:
+        """Pickled (sent to a worker process by a process pool's map) without its models: it arrives empty."""
+        return dict(size=self.size)
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["size"])
 
     def get(self, key: tuple, load: Callable[[], object]):
         """The value under `key`, loaded with `load()` on a miss."""

@@ -63,6 +63,7 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
     t1 = time.perf_counter()
     fit_pose = np.asarray(fit.pose, dtype=np.float64)
     deformed = model.deformer.deform(model.template, fit.x0, fit_pose, points)  # 2. f
+    # a stage that refines X' against the scan (a final fit) takes `deformed` here and returns a Deformation
     posed = deformed.posed  # 3. pose
     if posed is None:
         posed = pose_registration(model.template, deformed.verts, deformed.pose)

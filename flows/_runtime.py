@@ -212,7 +212,8 @@ class Progress:
 
     def step(self, n: int = 1) -> None:
         from prefect.artifacts import update_progress_artifact
-        from prefect.logging import get_run_logger
+
+        from tasks import run_logger
 
         with self._lock:
             self.done += n
@@ -220,7 +221,7 @@ class Progress:
                 self._shown = self.done
                 text = f"{self.description}: {self.done} of {self.total}"
                 update_progress_artifact(self.id, progress=100.0 * self.done / self.total, description=text)
-                get_run_logger().info(text)
+                run_logger().info(text)
 
 
 def cpu_count() -> int:

@@ -83,7 +83,7 @@ def test_peer_speed_diversity_and_targets_have_numbers(benchmarked):
     div = pd.read_parquet(bench / "table4_diversity.parquet").set_index("space")
     assert div.shape == (3, 3) and (div.to_numpy() > 0).all()
     speed = pd.read_parquet(bench / "speed.parquet")
-    assert {"projection g (pose + shape fit)", "NJF inference", "PCA rebuild per round"} <= set(speed["stage"])
+    assert {"projection g (pose + shape fit)", "deformer inference", "PCA rebuild per round"} <= set(speed["stage"])
     assert speed["median_s"].map(math.isfinite).all()
     assert pd.read_parquet(bench / "scaling.parquet")["n_scans"].nunique() >= 3
     targets = pd.read_parquet(bench / "targets.parquet")

@@ -16,8 +16,8 @@ Prints the machine, then
    10-minute budget. --long F also trains F x epochs and compares.
 3. --real: the round's own path instead of stand-ins. A PCA (k = 11) of the registered_pca manual
    registrations (as tasks/rounds.py rebuild_pca); pairs from g(S) exactly as tasks/scans.py prepare_pair
-   (`registration.deform_pair`, with the fitted pose for the pose correction), the pairs whose fit failed
-   left out as retrain_njf does; the eval scans
+   (`register.deform_pair`, with the fitted pose for the pose correction), the pairs whose fit failed
+   left out as retrain_deformer does; the eval scans
    registered and scored exactly as evaluate_scan (`register_points`, `evaluate_registration`). Prints eval
    v2v (cm) PCA only vs PCA + NJF, median and mean, and the training time.
 OMP/OpenBLAS threads are set to 1 before any import and torch.set_num_threads(1).
@@ -44,7 +44,7 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # repo root: reuse the tests' input builders
 
 from benchmarks.common import machine  # noqa: E402
-from bliss_core import njf, scan_io, skinning, synth  # noqa: E402
+from bliss_core import njf, njf_config, njf_inputs, njf_network, scan_io, skinning, synth  # noqa: E402
 from bliss_core import poisson as po  # noqa: E402
 from bliss_core.metrics import v2v_cm  # noqa: E402
 from bliss_core.shape_space import fit_shape_space, project, reconstruct  # noqa: E402
@@ -90,14 +90,14 @@ def pca_of(workspace: Path, k: int = 11):
 
 def timing(system, config, pairs, n_steps: int = 30):
     """(median s per training step, median s per scan for prepare_sample, for network + solve)."""
-    train = [njf.prepare_sample(system, x0, scan, target, config=config) for x0, scan, target in pairs[:2]]
+    train = [njf_inputs.prepare_sample(system, x0, scan, target, config=config) for x0, scan, target in pairs[:2]]
     epochs = max(1, n_steps // len(train))
     _, history = njf.train_njf(system, train, dataclasses.replace(config, epochs=epochs), progress=False)
-    model = njf._seeded_model(config, njf.topology_digest(system))  # untrained: same cost as a trained one
+    model = njf_network.seeded_model(config, njf_inputs.topology_digest(system))  # untrained: same cost as a trained one
     prep, net = [], []
     for x0, scan, _ in pairs:
         t0 = time.perf_counter()
-        sample = njf.prepare_sample(system, x0, scan, config=config)
+        sample = njf_inputs.prepare_sample(system, x0, scan, config=config)
         t1 = time.perf_counter()
         njf.predict(model, system, [sample])
         prep.append(t1 - t0)
@@ -107,10 +107,10 @@ def timing(system, config, pairs, n_steps: int = 30):
 
 def accuracy(system, config, train_pairs, eval_pairs, label: str):
     t0 = time.perf_counter()
-    train = [njf.prepare_sample(system, x0, scan, target, config=config) for _, x0, scan, target in train_pairs]
+    train = [njf_inputs.prepare_sample(system, x0, scan, target, config=config) for _, x0, scan, target in train_pairs]
     prep_s = time.perf_counter() - t0
     model, history = njf.train_njf(system, train, config, progress=sys.stderr.isatty())
-    evals = [njf.prepare_sample(system, x0, scan, config=config) for _, x0, scan, _ in eval_pairs]
+    evals = [njf_inputs.prepare_sample(system, x0, scan, config=config) for _, x0, scan, _ in eval_pairs]
     preds = njf.predict(model, system, evals)
     v2v_x0 = float(np.mean([v2v_cm(x0, target) for _, x0, _, target in eval_pairs]))
     v2v_njf = float(np.mean([v2v_cm(p, target) for p, (_, _, _, target) in zip(preds, eval_pairs)]))
@@ -133,12 +133,17 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
     """Section 3 of the module doc: the round's path (g, un-posed scan, NJF, evaluation)."""
     import pandas as pd
 
-    from bliss_core import registration, tables
+    from bliss_core import tables
+    from bliss_core.config import BlissConfig
+    from bliss_core.deformers import NJFDeformer
     from bliss_core.fit import FitModel
+    from bliss_core.models import RoundModel
+    from bliss_core.register import deform_pair, evaluate_registration, register_points
+    from bliss_core.selection import pair_usable
     from bliss_core.workspace import Workspace, load_scan
 
     ws = Workspace.open(workspace)
-    cfg = registration.BlissConfig(njf=config)
+    cfg = BlissConfig(njf=config)
     scans = pd.read_parquet(ws.table_path("scans"))
     regs = pd.read_parquet(ws.table_path("registrations"))
     manual = regs[regs.source == "manual"].set_index("scan_id")
@@ -149,12 +154,12 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
     t0 = time.perf_counter()
     samples, skipped = [], []
     for scan_id in ids("registered_deform"):
-        x0, canonical, fit = registration.deform_pair(fit_model, load_scan(ws, scan_id).points)
-        if not registration.njf_pair_usable(fit.fit_chamfer_mm, cfg):
+        x0, canonical, fit = deform_pair(fit_model, load_scan(ws, scan_id).points)
+        if not pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
             skipped.append(f"{scan_id} ({fit.fit_chamfer_mm:.0f} mm)")
             continue
         target = tables.list_to_verts(manual.loc[scan_id, "verts"])
-        samples.append(njf.prepare_sample(system, x0, canonical, target, pose=fit.pose, config=config))
+        samples.append(njf_inputs.prepare_sample(system, x0, canonical, target, pose=fit.pose, config=config))
     prep_s = time.perf_counter() - t0
     model, history = njf.train_njf(system, samples, config, progress=sys.stderr.isatty())
     print(f"real loop: {len(samples)} pairs from g(S) in {prep_s:.0f} s (left out, fit failed: {skipped or 'none'}); "
@@ -168,14 +173,14 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
         print(f"  pose correction: ridge weight {'none' if weight is None else f'{weight:g}'}; RMS vertex error "
               f"over the pairs {history['x0_rmse_cm']:.2f} cm for X0, {history['correction_loo_rmse_cm']:.2f} cm "
               "with the leave-one-out correction")
-    round_model = registration.RoundModel(template, fit_model, system, model, cfg, "bm_njf-real")
+    round_model = RoundModel(template, fit_model, NJFDeformer(system, model, None), cfg, "bm_njf-real")
     rows, njf_s = [], []
     for scan_id in ids("eval")[:eval_limit]:
         truth = synth.load_truth(ws.truth_dir / f"{scan_id}.npz")["canonical_verts"]
-        reg = registration.register_points(round_model, load_scan(ws, scan_id).points)
-        rows.append(registration.evaluate_registration(reg.x0, reg.verts, truth, template.faces))
-        njf_s.append(reg.seconds_njf)
-    pca, deformed = (np.array([r[k] for r in rows]) for k in ("v2v_pca_cm", "v2v_njf_cm"))
+        reg = register_points(round_model, load_scan(ws, scan_id).points)
+        rows.append(evaluate_registration(reg.x0, reg.verts, truth, template.faces))
+        njf_s.append(reg.seconds_deform)
+    pca, deformed = (np.array([r[k] for r in rows]) for k in ("v2v_pca_cm", "v2v_deformer_cm"))
     print(f"  eval v2v (cm, {len(rows)} scans): PCA only median {np.median(pca):.3f} mean {pca.mean():.3f}; "
           f"PCA + NJF median {np.median(deformed):.3f} mean {deformed.mean():.3f} "
           f"({100 * (pca.mean() - deformed.mean()) / pca.mean():+.1f} % lower mean); NJF better on "
@@ -187,7 +192,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--template", type=Path, default=DEFAULT_TEMPLATE)
     parser.add_argument("--workspace", type=Path, default=DEFAULT_WORKSPACE)
-    parser.add_argument("--epochs", type=int, default=njf.NJFConfig().epochs)
+    parser.add_argument("--epochs", type=int, default=njf_config.NJFConfig().epochs)
     parser.add_argument("--paper-scale", action="store_true",
                         help=f"train on {PAPER_PAIRS} unregistered scans (stand-in for |R_DEFORM| = 100)")
     parser.add_argument("--long", type=float, default=0.0, help="also train this many times the epochs")
@@ -196,7 +201,7 @@ def main() -> None:
     parser.add_argument("--eval-limit", type=int, default=None, help="--real: at most this many eval scans")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    config = njf.NJFConfig(epochs=args.epochs, threads=1, device="cpu")
+    config = njf_config.NJFConfig(epochs=args.epochs, threads=1, device="cpu")
 
     template = load_template(args.template)
     system = po.poisson_system(template.verts, template.faces)

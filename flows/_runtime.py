@@ -8,34 +8,29 @@ import math
 import os
 import re
 import threading
-from pathlib import Path
 
 import numpy as np
 
 from bliss_core import tables
 from bliss_core.errors import WorkspaceError
-from bliss_core.registration import BlissConfig, RoundPaths, default_data_root, read_json
+from bliss_core.config import BlissConfig, data_root
+from bliss_core.round_store import RoundPaths, read_json
 from bliss_core.workspace import Workspace
 
 
 def resolve_template(template: str | None) -> str:
     """Path of the template file: `template`, or the default anny-7k under the data root (built on first use)."""
-    if template:
-        path = Path(template)
-        if not path.is_file():
-            raise WorkspaceError(f"template file {path} does not exist; build it with `bliss template build` "
-                                 "or pass the path of a template .npz")
-        return str(path.resolve())
-    from bliss_core.template_build import template_path
+    from bliss_core.template_build import resolve_template_file
 
-    path = template_path(default_data_root())
-    if not path.is_file():
-        from bliss_core.anny_body import default_cache_dirs
-        from bliss_core.template_build import ensure_template
+    return resolve_template_file(template, data_root())
 
-        default_cache_dirs(default_data_root() / "cache")
-        ensure_template(default_data_root())
-    return str(path.resolve())
+
+def prepare_flow_process() -> None:
+    """The runtime setup of a process that runs rounds, once at its start (idempotent): the temporary server's
+    CPU priority lowered (`yield_embedded_server_cpu`) and the completed task runs' log lines dropped
+    (`quiet_task_completions`)."""
+    yield_embedded_server_cpu()
+    quiet_task_completions()
 
 
 def make_task_runner(cfg: BlissConfig):
@@ -67,16 +62,14 @@ EMBEDDED_SERVER_SETTINGS = {
     "PREFECT_API_EVENTS_STREAM_OUT_ENABLED": "false",  # live event stream to outside subscribers
     "PREFECT_SERVER_LOGS_STREAM_OUT_ENABLED": "false",  # live log stream to outside subscribers
     # the task-run recorder writes task-run states in batches of up to 100 (at least every 5 s) instead of one
-    # database transaction per state event: a third of its CPU per task run (12 -> 4 ms here)
+    # database transaction per state event (its cost: docs/BENCHMARKS.md)
     "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_BATCH_SIZE": "100",
     "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_READ_BATCH_SIZE": "100",
 }
 """Settings of Prefect's temporary local server: its services that serve only a UI, automations or outside
 subscribers (none of which the temporary server has) off, and task-run states recorded in batches. Flow and task
 runs, their states, logs and artifacts are still recorded (in $PREFECT_HOME/prefect.db, which a later `prefect
-server start` shows), a few seconds later at most. On the cores the scans are registered on, the services cost the
-server about a quarter of its CPU per task run and the one-by-one writes two thirds of the rest
-(benchmarks/bm_round.py)."""
+server start` shows), a few seconds later at most. What they cost a round: docs/BENCHMARKS.md (bm_round)."""
 
 
 def configure_embedded_server() -> bool:
@@ -93,8 +86,8 @@ def configure_embedded_server() -> bool:
 
 
 EMBEDDED_SERVER_NICENESS = 10
-"""Scheduling priority of the temporary server while rounds run: recording each task run costs it ~25 ms of CPU,
-which on a machine whose cores all register scans is taken from the scans; niced, it records them in the time
+"""Scheduling priority (nice value) of the temporary server while rounds run: recording task runs costs it CPU
+that, on a machine whose cores all register scans, is taken from the scans; niced, it records them in the time
 the round leaves idle (its records lag a little behind)."""
 
 
@@ -220,7 +213,7 @@ class Progress:
     def step(self, n: int = 1) -> None:
         from prefect.artifacts import update_progress_artifact
 
-        from tasks._common import logger
+        from tasks import run_logger
 
         with self._lock:
             self.done += n
@@ -228,7 +221,7 @@ class Progress:
                 self._shown = self.done
                 text = f"{self.description}: {self.done} of {self.total}"
                 update_progress_artifact(self.id, progress=100.0 * self.done / self.total, description=text)
-                logger().info(text)
+                run_logger().info(text)
 
 
 def cpu_count() -> int:

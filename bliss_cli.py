@@ -190,7 +190,8 @@ def _print_rounds(ws) -> None:
     if rows.empty:
         print("no round yet (run `bliss bootstrap WORKSPACE`)")
         return
-    cols = ["round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_pca_cm", "v2v_deformer_cm", "seconds_total"]
+    cols = ["round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm", "v2v_centred_cm",
+            "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "seconds_total"]
     print(rows[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}"))
 
 
@@ -217,10 +218,11 @@ def cmd_evaluate(args) -> int:
 
     s = evaluate(str(ws.root), round=args.round)
     report = ws.reports_dir / f"evaluation-round-{s['round']:03d}.md"
-    print(f"round {s['round']} on {s['n_scans']} held-out scans: v2v {s['mean_v2v_pca_cm']:.3f} cm PCA only, "
-          f"{s['mean_v2v_deformer_cm']:.3f} cm PCA + deformer; v2p {s['mean_v2p_pca_cm']:.3f} / "
-          f"{s['mean_v2p_deformer_cm']:.3f} cm "
-          f"(report: {report})")
+    print(f"round {s['round']} on {s['n_scans']} held-out scans, means (cm), PCA only / registration: v2v (the "
+          f"paper's, centred) {s['mean_v2v_centred_pca_cm']:.3f} / {s['mean_v2v_centred_cm']:.3f}; posed v2v "
+          f"{s['mean_posed_v2v_pca_cm']:.3f} / {s['mean_posed_v2v_cm']:.3f}; raw canonical v2v "
+          f"{s['mean_v2v_pca_cm']:.3f} / {s['mean_v2v_cm']:.3f}; v2p {s['mean_v2p_pca_cm']:.3f} / "
+          f"{s['mean_v2p_cm']:.3f} (report: {report})")
     return 0
 
 

@@ -30,6 +30,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import ast  # noqa: E402
+import dataclasses  # noqa: E402
 import hashlib  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
@@ -49,12 +50,15 @@ from bliss_core.workspace import Workspace, load_scan  # noqa: E402
 STAGES = ("floor", "g", "f", "final(g)", "final(f)", "pose | true shape", "pose | floor shape")
 
 
-def train_f(ws, template, system, fit_model, cfg, cache_dir: Path):
-    """The round's f from the registered_deform pairs (as tasks retrain_njf), cached by its inputs."""
+def train_f(ws, system, fit_model, cfg, cache_dir: Path):
+    """The round's f from the registered_deform pairs (as a round's retrain_deformer), cached by its inputs."""
     import pandas as pd
     import torch
 
-    from bliss_core import njf, registration
+    from bliss_core import njf, njf_checkpoint
+    from bliss_core.njf_inputs import prepare_sample
+    from bliss_core.register import deform_pair
+    from bliss_core.selection import pair_usable
 
     scans = pd.read_parquet(ws.table_path("scans"))
     regs = pd.read_parquet(ws.table_path("registrations"))
@@ -63,17 +67,17 @@ def train_f(ws, template, system, fit_model, cfg, cache_dir: Path):
     key = hashlib.sha256(json.dumps([fit_model.space.version, cfg.digest(), ids]).encode()).hexdigest()[:16]
     path = cache_dir / f"njf-{key}.safetensors"
     if path.is_file():
-        return njf.load_checkpoint(path, system), f"cached {path.name}"
+        return njf_checkpoint.load_checkpoint(path, system), f"cached {path.name}"
     samples = []
     for scan_id in ids:
-        x0, canonical, fit = registration.deform_pair(fit_model, load_scan(ws, scan_id).points)
-        if registration.njf_pair_usable(fit.fit_chamfer_mm, cfg):
+        x0, canonical, fit = deform_pair(fit_model, load_scan(ws, scan_id).points)
+        if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
             target = tables.list_to_verts(manual.loc[scan_id, "verts"])
-            samples.append(njf.prepare_sample(system, x0, canonical, target, pose=fit.pose, config=cfg.njf))
+            samples.append(prepare_sample(system, x0, canonical, target, pose=fit.pose, config=cfg.njf))
     torch.set_num_threads(1)
     model, _ = njf.train_njf(system, samples, cfg.njf, progress=False)
-    njf.save_checkpoint(model, model.config, path)
-    return njf.load_checkpoint(path, system), f"trained on {len(samples)} pairs, saved {path.name}"
+    njf_checkpoint.save_checkpoint(model, model.config, path)
+    return njf_checkpoint.load_checkpoint(path, system), f"trained on {len(samples)} pairs, saved {path.name}"
 
 
 def measure(stage_rows: dict, name: str, canonical, posed, truth, truth_posed, faces, regions):
@@ -93,38 +97,37 @@ def main() -> None:
     p.add_argument("--final", action="append", default=[], metavar="NAME=VALUE",
                    help="override a FinalFitConfig setting (a Python literal), e.g. --final laplacian_weight=10")
     p.add_argument("--final-from", default="g,f", help="inputs of the final fit: g (X0), f (X'), or both")
-    p.add_argument("--final-k", type=int, default=0,
-                   help="components of the space the final fit moves along (default: the round's k)")
     p.add_argument("--json", type=Path, help="also write the per-scan figures here")
     args = p.parse_args()
     import torch
 
-    from bliss_core import poisson, registration
+    from bliss_core import poisson
     from bliss_core.chamfer import ScanIndex, chamfer
+    from bliss_core.config import BlissConfig
+    from bliss_core.deformers import NJFDeformer
     from bliss_core.fit import FitModel
+    from bliss_core.models import RoundModel
+    from bliss_core.register import pose_registration, register_points
     from scipy.stats import spearmanr
 
     torch.set_num_threads(1)
     overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.final)}
-    final_cfg = FinalFitConfig(**overrides)
+    final_cfg = dataclasses.replace(BlissConfig().final_fit, **overrides)
     template = load_template(template_path(PROJECT / "data"))
     ws = Workspace.open(args.workspace)
     scans = tables.read_table(ws.table_path("scans"), tables.SCANS)
     regs = tables.read_table(ws.table_path("registrations"), tables.REGISTRATIONS)
     manual = regs[regs.source == "manual"].set_index("scan_id")
     pca_ids = sorted(scans.scan_id[(scans.split == "registered_pca") & (scans.status == "ok")])
-    cfg = registration.BlissConfig()
+    cfg = BlissConfig()
     space = fit_shape_space(tables.stack_verts(manual.loc[pca_ids, "verts"]).astype(np.float64), k=cfg.k)
     fit_model = FitModel(template, space, cfg.fit)
     system = poisson.poisson_system(template.verts, template.faces)
     cache = PROJECT / "data" / "benchmarks" / "decompose"
     cache.mkdir(parents=True, exist_ok=True)
-    njf_model, how = train_f(ws, template, system, fit_model, cfg, cache)
-    final_model = fit_model
-    if args.final_k:
-        final_model = FitModel(template, fit_shape_space(tables.stack_verts(manual.loc[pca_ids, "verts"])
-                                                         .astype(np.float64), k=args.final_k), cfg.fit)
-    round_model = registration.RoundModel(template, fit_model, system, njf_model, cfg, "bm_decompose")
+    njf_model, how = train_f(ws, system, fit_model, cfg, cache)
+    # g and f as a round runs them; the final fit is run here, from either
+    round_model = RoundModel(template, fit_model, NJFDeformer(system, njf_model, None), None, cfg, "bm_decompose")
     regions = metrics.body_regions(template.bone_names, template.weights)
     solver = OffsetSolver(template.faces, template.n_verts, final_cfg)
     print("# machine:", machine(), "; threads: 1")
@@ -141,9 +144,9 @@ def main() -> None:
         st, seconds, scores = {}, {}, {}
         floor = reconstruct(space, project(space, truth))
         measure(st, "floor", floor, None, truth, truth_posed, template.faces, regions)
-        reg = registration.register_points(round_model, scan.points)
-        seconds["g"], seconds["f"] = reg.seconds_fit, reg.seconds_njf
-        g_posed = registration._pose(template, reg.x0, reg.fit_pose)
+        reg = register_points(round_model, scan.points)
+        seconds["g"], seconds["f"] = reg.seconds_fit, reg.seconds_deform
+        g_posed = pose_registration(template, reg.x0, reg.fit_pose)
         measure(st, "g", reg.x0, g_posed, truth, truth_posed, template.faces, regions)
         measure(st, "f", reg.verts, reg.posed, truth, truth_posed, template.faces, regions)
         t = time.perf_counter()
@@ -154,9 +157,9 @@ def main() -> None:
         for name, (verts, pose) in inputs.items():
             if name[6:-1] not in args.final_from.split(","):
                 continue
-            out = final_fit(final_model, verts, pose, scan.points, final_cfg, solver=solver)
+            out = final_fit(fit_model, verts, pose, scan.points, final_cfg, solver=solver)
             seconds[name] = out.seconds
-            posed = registration._pose(template, out.verts, out.pose)
+            posed = pose_registration(template, out.verts, out.pose)
             measure(st, name, out.verts, posed, truth, truth_posed, template.faces, regions)
             scores[name] = chamfer(posed, index).chamfer_mm
             scores[f"{name} offsets"] = 1000 * float(np.sqrt((out.offsets ** 2).sum(axis=1).mean()))
@@ -164,7 +167,7 @@ def main() -> None:
             pose_only = FinalFitConfig(alternations=0, pose_iterations=8, fit_betas=False)
             for name, shape in (("pose | true shape", truth), ("pose | floor shape", floor)):
                 out = final_fit(fit_model, shape, reg.fit_pose, scan.points, pose_only)
-                measure(st, name, shape, registration._pose(template, shape, out.pose), truth, truth_posed,
+                measure(st, name, shape, pose_registration(template, shape, out.pose), truth, truth_posed,
                         template.faces, regions)
         rows.append(dict(scan_id=scan_id, stages=st, seconds=seconds, scores=scores))
         print(f"  {scan_id}: posed g {st['g']['posed']:.2f} f {st['f']['posed']:.2f} final "

@@ -173,14 +173,15 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
         print(f"  pose correction: ridge weight {'none' if weight is None else f'{weight:g}'}; RMS vertex error "
               f"over the pairs {history['x0_rmse_cm']:.2f} cm for X0, {history['correction_loo_rmse_cm']:.2f} cm "
               "with the leave-one-out correction")
-    round_model = RoundModel(template, fit_model, NJFDeformer(system, model, None), cfg, "bm_njf-real")
+    # the network's own output: no final fit after it
+    round_model = RoundModel(template, fit_model, NJFDeformer(system, model, None), None, cfg, "bm_njf-real")
     rows, njf_s = [], []
     for scan_id in ids("eval")[:eval_limit]:
-        truth = synth.load_truth(ws.truth_dir / f"{scan_id}.npz")["canonical_verts"]
-        reg = register_points(round_model, load_scan(ws, scan_id).points)
-        rows.append(evaluate_registration(reg.x0, reg.verts, truth, template.faces))
+        scan = load_scan(ws, scan_id)
+        reg = register_points(round_model, scan.points)
+        rows.append(evaluate_registration(template, reg, scan, synth.load_truth(ws.truth_dir / f"{scan_id}.npz")))
         njf_s.append(reg.seconds_deform)
-    pca, deformed = (np.array([r[k] for r in rows]) for k in ("v2v_pca_cm", "v2v_deformer_cm"))
+    pca, deformed = (np.array([r[k] for r in rows]) for k in ("v2v_pca_cm", "v2v_cm"))
     print(f"  eval v2v (cm, {len(rows)} scans): PCA only median {np.median(pca):.3f} mean {pca.mean():.3f}; "
           f"PCA + NJF median {np.median(deformed):.3f} mean {deformed.mean():.3f} "
           f"({100 * (pca.mean() - deformed.mean()) / pca.mean():+.1f} % lower mean); NJF better on "

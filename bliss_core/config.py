@@ -17,6 +17,7 @@ from typing import Any, Mapping
 
 from bliss_core.checks import is_int, is_number
 from bliss_core.errors import ConfigError
+from bliss_core.final_fit import FinalFitConfig
 from bliss_core.fit import FitConfig
 from bliss_core.njf_config import NJFConfig
 
@@ -48,6 +49,8 @@ class BlissConfig:
     """Settings of the projection g(S) (pose + shape fit)."""
     njf: NJFConfig = field(default_factory=NJFConfig)
     """Settings of the deformation network f and its training (used when deformer is "njf")."""
+    final_fit: FinalFitConfig = field(default_factory=FinalFitConfig)
+    """Settings of the final fit of the registration to the scan, after the deformer (`final_fit`)."""
     deformer: str = "njf"
     """The deformation model f, one of DEFORMERS: "none" (PCA only: X' = X0, nothing trained), "njf" (trained
     each round on R_DEFORM), "displacement" or "edge" (`baselines.register_nonrigid` with its default settings;
@@ -80,6 +83,8 @@ class BlissConfig:
             raise ConfigError(f"fit must be a FitConfig, got {type(self.fit).__name__}")
         if not isinstance(self.njf, NJFConfig):
             raise ConfigError(f"njf must be an NJFConfig, got {type(self.njf).__name__}")
+        if not isinstance(self.final_fit, FinalFitConfig):
+            raise ConfigError(f"final_fit must be a FinalFitConfig, got {type(self.final_fit).__name__}")
         for name in ("njf_warm_start", "evaluate_rounds"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -113,7 +118,7 @@ class BlissConfig:
         return self.max_workers or max(1, os.cpu_count() or 1)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict (nested dicts for fit and njf)."""
+        """Plain JSON-able dict (nested dicts for fit, njf and final_fit)."""
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
     def to_json(self) -> str:
@@ -125,7 +130,7 @@ class BlissConfig:
         of older versions load too: `use_njf` false means deformer "none" (true: the `deformer` given)."""
         data = _upgrade(dict(data or {}))
         _check_keys("config", data, cls)
-        for name, sub in (("fit", FitConfig), ("njf", NJFConfig)):
+        for name, sub in (("fit", FitConfig), ("njf", NJFConfig), ("final_fit", FinalFitConfig)):
             value = data.get(name)
             if isinstance(value, Mapping):
                 value = dict(value)
@@ -144,6 +149,14 @@ class BlissConfig:
             raise
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"invalid configuration: {exc}") from None
+
+    @classmethod
+    def recorded(cls, data: Mapping[str, Any]) -> "BlissConfig":
+        """The config a round recorded (round.json): one written before the final fit existed (no `final_fit`
+        entry) ran without it."""
+        data = dict(data)
+        data.setdefault("final_fit", {"enabled": False})
+        return cls.from_dict(data)
 
     @classmethod
     def coerce(cls, config) -> "BlissConfig":
@@ -171,6 +184,8 @@ class BlissConfig:
         data = {k: v for k, v in self.to_dict().items() if k not in RUN_CONTROL_FIELDS}
         data["njf"].pop("threads", None)  # speed only
         data["njf"].pop("device", None)
+        if not data["final_fit"]["enabled"]:
+            del data["final_fit"]  # as versions before the final fit hashed it
         data["use_njf"] = data["deformer"] != "none"
         if data["deformer"] in ("none", "njf"):
             del data["deformer"]

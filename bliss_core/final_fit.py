@@ -52,6 +52,8 @@ __all__ = ["FinalFitConfig", "FinalFitResult", "OffsetSolver", "final_fit", "uni
 class FinalFitConfig:
     """Settings of the final fit. Lengths in metres."""
 
+    enabled: bool = True
+    """False: the registration is the deformer's X' as it is (rounds written before this stage existed)."""
     alternations: int = 3
     """Offset solves, each after a pose step (a last pose step follows the last solve)."""
     pose_iterations: int = 2
@@ -80,6 +82,8 @@ class FinalFitConfig:
     seed: int = 0
 
     def __post_init__(self):
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"final fit config: enabled must be true or false, got {self.enabled!r}")
         for name in ("alternations", "pose_iterations", "offset_iterations", "solves_per_match", "points"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ConfigError(f"final fit config: {name} must be a non-negative integer, got "

@@ -18,6 +18,7 @@ import numpy as np
 from bliss_core.config import BlissConfig
 from bliss_core.deformers import Deformer, NJFDeformer, NoDeformer, NonRigidDeformer
 from bliss_core.errors import WorkspaceError
+from bliss_core.final_fit import OffsetSolver
 from bliss_core.fit import FitModel
 from bliss_core.round_store import RoundPaths, read_json, round_config, round_info, sha256_arrays, stored_model
 from bliss_core.template import Template
@@ -54,12 +55,13 @@ def template_content_digest(template: Template) -> str:
 
 @dataclass(frozen=True, eq=False)
 class RoundModel:
-    """What registering a scan needs: the template, the fit model of g, the deformer f, the config and the
-    model version."""
+    """What registering a scan needs: the template, the fit model of g, the deformer f, the final fit's
+    factorized offset solve (None when the config turns the final fit off), the config and the model version."""
 
     template: Template
     fit_model: FitModel
     deformer: Deformer
+    offset_solver: OffsetSolver | None
     config: BlissConfig
     version: str
 
@@ -84,7 +86,8 @@ def load_round_model(template: Template, pca_path: Path, njf_path: Path | None, 
 
     space = load_shape_space(pca_path)
     deformer = make_deformer(config, template, njf_path)
-    return RoundModel(template, FitModel(template, space, config.fit), deformer, config,
+    solver = OffsetSolver(template.faces, template.n_verts, config.final_fit) if config.final_fit.enabled else None
+    return RoundModel(template, FitModel(template, space, config.fit), deformer, solver, config,
                       model_version(space.version, deformer.version, config.digest()))
 
 

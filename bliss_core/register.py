@@ -4,9 +4,11 @@
 
 1. g: projection of the scan on the shape space, (betas, theta) (`fit.project_scan`), X0 = mean + B betas;
 2. f: the round's deformer, X' = f(X0, theta, S) (`deformers`; X' = X0 for PCA only);
-3. pose: X' posed with its pose (LBS, joints regressed from X'), in the scan's pipeline frame, unless the
-   deformer posed it itself;
-then, by the caller, 4. score: D(S) = two-sided Chamfer of the posed X' to the scan (`score_registration`, mm).
+3. the final fit of the registration to the scan (`final_fit`): pose, shape coefficients and smooth canonical
+   offsets, so that the posed registration X overlays the scan (X = X' when the config turns it off);
+4. pose: X posed with its pose (LBS, joints regressed from X), in the scan's pipeline frame (a deformer that
+   poses X' itself, the baselines, keeps its posing when there is no final fit);
+then, by the caller, 5. score: D(S) = two-sided Chamfer of the posed X to the scan (`score_registration`, mm).
 
 `deform_pair` prepares a training pair of f (X0 and the un-posed scan) with the same g.
 
@@ -24,6 +26,7 @@ import numpy as np
 from bliss_core import skinning
 from bliss_core.chamfer import ScanIndex, chamfer
 from bliss_core.deformers import unpose_scan
+from bliss_core.final_fit import final_fit
 from bliss_core.fit import FitModel, project_scan
 from bliss_core.models import RoundModel
 from bliss_core.template import Template
@@ -40,13 +43,15 @@ class ScanRegistration:
     pose: np.ndarray  # (J*3 + 3,) the registration's pose: LBS(X', pose) overlays the scan
     fit_pose: np.ndarray  # (J*3 + 3,) g's pose, for X0: the same but for the root translation (f's shift)
     x0: np.ndarray  # (V, 3) canonical PCA fit
-    verts: np.ndarray  # (V, 3) canonical registration X' (X0 without a deformation model)
-    posed: np.ndarray  # (V, 3) X' posed with `pose`
+    deformed: np.ndarray  # (V, 3) the deformer's canonical X' (X0 for PCA only), before the final fit
+    verts: np.ndarray  # (V, 3) canonical registration X (X' after the final fit)
+    posed: np.ndarray  # (V, 3) X posed with `pose`
     fit_chamfer_mm: float  # posed X0 vs the scan
     converged: bool  # whether g converged
     message: str  # g's note on its convergence
     seconds_fit: float  # time of g
-    seconds_deform: float  # time of f and posing
+    seconds_deform: float  # time of f
+    seconds_final_fit: float  # time of the final fit and posing
 
 
 def pose_registration(template: Template, verts: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -55,22 +60,26 @@ def pose_registration(template: Template, verts: np.ndarray, pose: np.ndarray) -
 
 
 def register_points(model: RoundModel, points) -> ScanRegistration:
-    """Register scan points (P, 3; pipeline frame: metres, z up, floor z=0) with a round's model: g, then f,
-    then posing (module doc, stages 1-3). Raises ScanError for unusable points."""
+    """Register scan points (P, 3; pipeline frame: metres, z up, floor z=0) with a round's model: g, f, the
+    final fit, posing (module doc, stages 1-4). Raises ScanError for unusable points."""
     t0 = time.perf_counter()
     points = np.asarray(points, dtype=np.float64)
     fit = project_scan(model.fit_model, points)  # 1. g
     t1 = time.perf_counter()
     fit_pose = np.asarray(fit.pose, dtype=np.float64)
     deformed = model.deformer.deform(model.template, fit.x0, fit_pose, points)  # 2. f
-    # a stage that refines X' against the scan (a final fit) takes `deformed` here and returns a Deformation
-    posed = deformed.posed  # 3. pose
-    if posed is None:
-        posed = pose_registration(model.template, deformed.verts, deformed.pose)
-    return ScanRegistration(betas=np.asarray(fit.betas), pose=deformed.pose, fit_pose=fit_pose,
-                            x0=np.asarray(fit.x0), verts=np.asarray(deformed.verts), posed=posed,
+    t2 = time.perf_counter()
+    verts, pose, posed = deformed.verts, deformed.pose, deformed.posed
+    if model.offset_solver is not None:  # 3. the final fit
+        refined = final_fit(model.fit_model, verts, pose, points, model.config.final_fit, model.offset_solver)
+        verts, pose, posed = refined.verts, refined.pose, None
+    if posed is None:  # 4. pose
+        posed = pose_registration(model.template, verts, pose)
+    return ScanRegistration(betas=np.asarray(fit.betas), pose=pose, fit_pose=fit_pose, x0=np.asarray(fit.x0),
+                            deformed=np.asarray(deformed.verts), verts=np.asarray(verts), posed=posed,
                             fit_chamfer_mm=float(fit.fit_chamfer_mm), converged=bool(fit.converged),
-                            message=fit.message, seconds_fit=t1 - t0, seconds_deform=time.perf_counter() - t1)
+                            message=fit.message, seconds_fit=t1 - t0, seconds_deform=t2 - t1,
+                            seconds_final_fit=time.perf_counter() - t2)
 
 
 def score_registration(posed, points, *, trim_fraction: float = 0.0, threads: int | None = None) -> float:
@@ -86,11 +95,20 @@ def deform_pair(fit_model: FitModel, points) -> tuple[np.ndarray, np.ndarray, An
     return fit.x0, canonical, fit
 
 
-def evaluate_registration(x0, verts, truth, faces) -> dict[str, float]:
-    """v2v and v2p (cm) of the PCA fit X0 and the registration X' (both (V, 3) canonical) against the true
-    canonical registration (V, 3) with the template's faces (F, 3); keys v2v_pca_cm, v2v_deformer_cm,
-    v2p_pca_cm, v2p_deformer_cm ("deformer": X' of whichever deformer the round ran)."""
-    from bliss_core.metrics import v2p_cm, v2v_cm
+def evaluate_registration(template: Template, reg: ScanRegistration, scan, truth: dict) -> dict[str, float]:
+    """The figures (cm) of a registration against the synthetic truth (`synth.load_truth`: canonical_verts and
+    posed_verts, the latter in the scan file's frame): for X0 (PCA only), the deformer's X' and the registration
+    X, the paper's v2v (centred canonical), the raw canonical v2v, the posed v2v in the scan's frame and v2p;
+    keys as the columns of `tables.EVALUATIONS`. `scan` is the `scan_io.Scan` registered."""
+    from bliss_core.metrics import posed_v2v_cm, v2p_cm, v2v_centred_cm, v2v_cm
 
-    return dict(v2v_pca_cm=v2v_cm(x0, truth), v2v_deformer_cm=v2v_cm(verts, truth),
-                v2p_pca_cm=v2p_cm(x0, truth, faces), v2p_deformer_cm=v2p_cm(verts, truth, faces))
+    canonical = np.asarray(truth["canonical_verts"], np.float64)
+    posed_truth, faces = truth["posed_verts"], template.faces
+    return dict(
+        v2v_centred_pca_cm=v2v_centred_cm(reg.x0, canonical),
+        v2v_centred_deformer_cm=v2v_centred_cm(reg.deformed, canonical),
+        v2v_centred_cm=v2v_centred_cm(reg.verts, canonical),
+        v2v_pca_cm=v2v_cm(reg.x0, canonical), v2v_cm=v2v_cm(reg.verts, canonical),
+        posed_v2v_pca_cm=posed_v2v_cm(pose_registration(template, reg.x0, reg.fit_pose), scan, posed_truth),
+        posed_v2v_cm=posed_v2v_cm(reg.posed, scan, posed_truth),
+        v2p_pca_cm=v2p_cm(reg.x0, canonical, faces), v2p_cm=v2p_cm(reg.verts, canonical, faces))

@@ -240,13 +240,13 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
     from bliss_core import tables
     from bliss_core.round_store import round_config
 
-    deformer = f"PCA + {round_config(ws, number).deformer}"
+    registered = f"PCA + {round_config(ws, number).deformer} + final fit"
     evals = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)
     evals = evals[(evals["round"] == number) & (evals["model_version"] == model_version)]
     images = []
     if len(evals):
-        png = render_histogram_png({"PCA only": evals["v2v_pca_cm"], deformer: evals["v2v_deformer_cm"]},
-                                   xlabel="v2v (cm)", title=f"round {number}: held-out v2v error")
+        png = render_histogram_png({"PCA only": evals["v2v_centred_pca_cm"], registered: evals["v2v_centred_cm"]},
+                                   xlabel="v2v, centred (cm)", title=f"round {number}: held-out v2v error")
         (ws.reports_dir / f"round-{number:03d}-v2v.png").write_bytes(png)
         images.append(("held-out v2v", png))
     png = render_histogram_png({"candidates": [s["chamfer_mm"] for s in scores]}, xlabel="Chamfer to the scan (mm)",
@@ -262,7 +262,9 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
         f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
         f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = best {_fmt(th['min_mm'], 'mm')} + spread "
         f"{_fmt(th['std_mm'], 'mm')}{cap}",
-        f"- held-out v2v: PCA only {_fmt(row['v2v_pca_cm'], 'cm')}, {deformer} {_fmt(row['v2v_deformer_cm'], 'cm')}"
+        f"- held-out v2v (the paper's, centred): PCA only {_fmt(row['v2v_centred_pca_cm'], 'cm')}, {registered} "
+        f"{_fmt(row['v2v_centred_cm'], 'cm')}; posed registration in the scan's frame "
+        f"{_fmt(row['posed_v2v_cm'], 'cm')}; raw canonical {_fmt(row['v2v_pca_cm'], 'cm')} / {_fmt(row['v2v_cm'], 'cm')}"
         + (f" over {len(evals)} scans" if len(evals) else ""),
         f"- model version `{model_version}`",
         f"- seconds: PCA {row['seconds_pca']:.1f}, deformation {row['seconds_deform']:.1f}, registering "

@@ -215,7 +215,12 @@ def _replace_round_rows(path: Path, schema, number: int, rows: list[dict]) -> No
         tables.write_table(schema, merge_round_rows(tables.read_table(path, schema), schema, number, rows), path)
 
 
+EVAL_SUMMARY = ("v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm")
+"""Columns of the `rounds` table that are means of the same columns of the round's `evaluations`."""
+
+
 def _mean_or_none(values) -> float | None:
+    values = values.dropna()
     return float(values.mean()) if len(values) else None
 
 
@@ -266,10 +271,9 @@ def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], thresho
     evals = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)
     evals = evals[(evals["round"] == number) & (evals["model_version"] == version)]
     evals = evals[evals["scan_id"].isin(plan.get("eval", []))].sort_values("scan_id")
-    v2v_pca, v2v_deformer = _mean_or_none(evals["v2v_pca_cm"]), _mean_or_none(evals["v2v_deformer_cm"])
+    figures = {name: _mean_or_none(evals[name]) for name in EVAL_SUMMARY}
     row = dict(round=number, n_pca=len(plan["r_pca"]), n_deform=len(plan["r_deform"]),
-               n_pending=len(plan["pending"]), threshold_mm=th, n_accepted=len(accepted),
-               v2v_pca_cm=v2v_pca, v2v_deformer_cm=v2v_deformer,
+               n_pending=len(plan["pending"]), threshold_mm=th, n_accepted=len(accepted), **figures,
                seconds_pca=float(timings.get("pca", 0.0)), seconds_deform=float(timings.get("deform", 0.0)),
                seconds_register=float(timings.get("register", 0.0)), seconds_total=float(timings.get("total", 0.0)))
     tables.upsert_rows(ws.table_path("rounds"), tables.ROUNDS, [row], key=("round",))
@@ -277,10 +281,12 @@ def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], thresho
     info = round_info(ws, number)
     info.update(status="complete", completed_at=utc_now(), model_version=version,
                 threshold=threshold_info, n_accepted=len(accepted), n_candidates=len(cands),
-                v2v_pca_cm=v2v_pca, v2v_deformer_cm=v2v_deformer, n_eval=int(len(evals)))
+                **figures, n_eval=int(len(evals)))
     write_json(paths.info, info)
     log.info(f"round {number} complete: {len(accepted)} of {len(decisions)} scans accepted into the shape space "
              f"(threshold {th:.2f} mm)"
-             + (f"; held-out v2v {v2v_pca:.2f} cm with PCA only, {v2v_deformer:.2f} cm with PCA + "
-                f"{round_config(ws, number).deformer}" if v2v_pca is not None else ""))
+             + (f"; held-out v2v (centred) {figures['v2v_centred_pca_cm']:.2f} cm with PCA only, "
+                f"{figures['v2v_centred_cm']:.2f} cm registered (PCA + {round_config(ws, number).deformer} + "
+                f"final fit), posed {figures['posed_v2v_cm']:.2f} cm"
+                if figures["v2v_centred_cm"] is not None else ""))
     return row

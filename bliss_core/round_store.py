@@ -164,7 +164,7 @@ def round_config(ws, number: int):
     """The BlissConfig a started round records."""
     from bliss_core.config import BlissConfig
 
-    return BlissConfig.from_dict(round_info(ws, number)["config"])
+    return BlissConfig.recorded(round_info(ws, number)["config"])
 
 
 def stored_model(ws, number: int) -> dict:

@@ -159,8 +159,9 @@ def _register_and_score(model, points, cfg):
 
 
 def evaluate_scan(ws, number: int, scan_id: str, *, models: ModelCache | None = None, log=None) -> dict:
-    """Register a held-out scan with the round's model and compare X0 (PCA only) and X' (PCA + deformer) with
-    its ground truth (v2v and v2p, cm); recorded in the `evaluations` table."""
+    """Register a held-out scan with the round's model and compare X0 (PCA only), the deformer's X' and the
+    registration with its ground truth (`register.evaluate_registration`); recorded in the `evaluations`
+    table."""
     from bliss_core.synth import load_truth
 
     t0 = time.perf_counter()
@@ -175,10 +176,10 @@ def evaluate_scan(ws, number: int, scan_id: str, *, models: ModelCache | None = 
     try:
         model = models.round_model(ws, number)
         scan = load_scan(ws, scan_id)
-        truth = load_truth(ws.truth_dir / f"{scan_id}.npz")["canonical_verts"]
+        truth = load_truth(ws.truth_dir / f"{scan_id}.npz")
         reg, chamfer_mm = _register_and_score(model, scan.points, cfg)
         with kdtree_threads(cfg.torch_threads):
-            metrics = evaluate_registration(reg.x0, reg.verts, truth, model.template.faces)
+            metrics = evaluate_registration(model.template, reg, scan, truth)
     except BlissError as exc:
         return failed_record(scan_id, exc, "evaluate", log)
     row = dict(round=number, scan_id=scan_id, **{k: float(v) for k, v in metrics.items()},

@@ -1,7 +1,8 @@
 """Parquet tables of a workspace: schemas, validated atomic writes, reads and upserts.
 
 One schema per table of DESIGN.md section 4; units are in column names (`chamfer_mm`, `v2v_pca_cm`,
-`seconds_*`). Vertex arrays (V x 3, metres, template vertex order) are stored flattened as
+`seconds_*`). A table written by an older version reads with the columns renamed since (RENAMED_COLUMNS) and
+the nullable columns added since as nulls. Vertex arrays (V x 3, metres, template vertex order) are stored flattened as
 list<float32> of length 3V: `verts_to_list` / `list_to_verts` convert.
 
 Writes go to a temporary file in the table's folder, are fsynced and then `os.replace`d over the
@@ -97,9 +98,15 @@ ROUNDS = _schema(
     _field("n_pending", pa.int64(), doc="|U| still pending at the start of the round"),
     _field("threshold_mm", pa.float64()),
     _field("n_accepted", pa.int64()),
-    _field("v2v_pca_cm", pa.float64(), nullable=True, doc="eval v2v, PCA only; null without truth"),
-    _field("v2v_deformer_cm", pa.float64(), nullable=True,
-           doc="eval v2v, PCA + the round's deformer (NJF, a baseline, or none); null without truth"),
+    _field("v2v_centred_pca_cm", pa.float64(), nullable=True,
+           doc="eval mean of the paper's v2v (centred canonical) of X0, PCA only; null without truth"),
+    _field("v2v_centred_cm", pa.float64(), nullable=True,
+           doc="eval mean of the paper's v2v (centred canonical) of the registration; null without truth"),
+    _field("posed_v2v_cm", pa.float64(), nullable=True,
+           doc="eval mean v2v of the posed registration in the scan's frame; null without truth"),
+    _field("v2v_pca_cm", pa.float64(), nullable=True, doc="eval mean raw canonical v2v, PCA only; null without truth"),
+    _field("v2v_cm", pa.float64(), nullable=True,
+           doc="eval mean raw canonical v2v of the registration (deformer + final fit); null without truth"),
     _field("seconds_pca", pa.float64()),
     _field("seconds_deform", pa.float64()),
     _field("seconds_register", pa.float64()),
@@ -110,10 +117,20 @@ EVALUATIONS = _schema(
     "evaluations",
     _field("round", pa.int32()),
     _field("scan_id", pa.string()),
-    _field("v2v_pca_cm", pa.float64(), doc="canonical X0 (PCA only) vs truth, mean vertex distance"),
-    _field("v2v_deformer_cm", pa.float64(), doc="canonical X' (PCA + the round's deformer) vs truth"),
+    _field("v2v_centred_pca_cm", pa.float64(), nullable=True,
+           doc="the paper's v2v: X0 (PCA only) and the truth each centred, mean vertex distance"),
+    _field("v2v_centred_deformer_cm", pa.float64(), nullable=True,
+           doc="the paper's v2v of the deformer's X', before the final fit"),
+    _field("v2v_centred_cm", pa.float64(), nullable=True,
+           doc="the paper's v2v of the registration X (deformer + final fit): the headline figure"),
+    _field("v2v_pca_cm", pa.float64(), doc="raw canonical X0 vs truth, mean vertex distance"),
+    _field("v2v_cm", pa.float64(), doc="raw canonical registration X vs truth"),
+    _field("posed_v2v_pca_cm", pa.float64(), nullable=True,
+           doc="X0 posed with g's pose vs the true posed body, in the scan's frame"),
+    _field("posed_v2v_cm", pa.float64(), nullable=True,
+           doc="the posed registration (what `bliss register` writes) vs the true posed body, in the scan's frame"),
     _field("v2p_pca_cm", pa.float64(), doc="X0 vertices to the true surface"),
-    _field("v2p_deformer_cm", pa.float64(), doc="X' vertices to the true surface"),
+    _field("v2p_cm", pa.float64(), doc="registration vertices to the true surface"),
     _field("fit_chamfer_mm", pa.float64()),
     _field("chamfer_mm", pa.float64()),
     _field("model_version", pa.string()),
@@ -153,8 +170,10 @@ SCHEMAS: dict[str, pa.Schema] = {
     "evaluations": EVALUATIONS,
 }
 
-RENAMED_COLUMNS = {"v2v_njf_cm": "v2v_deformer_cm", "v2p_njf_cm": "v2p_deformer_cm"}
-"""Columns of older versions (old name -> name now), renamed when a table is read."""
+RENAMED_COLUMNS = {"v2v_njf_cm": "v2v_cm", "v2p_njf_cm": "v2p_cm", "v2v_deformer_cm": "v2v_cm",
+                   "v2p_deformer_cm": "v2p_cm"}
+"""Columns of older versions (old name -> name now), renamed when a table is read. Before the final fit, the
+registration was the deformer's X', so its figures are the registration's."""
 
 
 def schema_for(name_or_schema: str | pa.Schema) -> pa.Schema:
@@ -317,7 +336,9 @@ def read_arrow(path, name_or_schema: str | pa.Schema) -> pa.Table:
             "restore it from a backup or delete it to recompute"
         ) from None
     table = _renamed(table, schema)
-    missing = [n for n in schema.names if n not in table.schema.names]
+    for name in [n for n in schema.names if n not in table.schema.names and schema.field(n).nullable]:
+        table = table.append_column(schema.field(name), pa.nulls(len(table), schema.field(name).type))
+    missing = [n for n in schema.names if n not in table.schema.names]  # columns added since: null above
     if missing:
         raise WorkspaceError(
             f"table file {path} lacks column(s) {missing} of table {table_name(schema)!r}; "

@@ -259,16 +259,17 @@ def table2_rows(arms: list[Arm], rounds: pd.DataFrame, evals: pd.DataFrame) -> l
             continue
         last = int(r["round"].iloc[-1])
         e = evals[(evals["arm"] == a.name) & (evals["round"] == last)]
-        kind = "pca" if a.uses_x0 else "deformer"
+        suffix = "_pca_cm" if a.uses_x0 else "_cm"  # PCA only: X0; otherwise the registration
         first = evals[(evals["arm"] == a.name) & (evals["round"] == int(r["round"].iloc[0]))]
+        mean = lambda df, metric: float(df[metric + suffix].mean()) if len(df) else math.nan  # noqa: E731
         out.append(dict(arm=a.name, method=ARM_TITLES.get(a.name, f"BLiSS PCA + NJF from {round(100 * a.fraction)} %"),
                         rounds=last, n_pca_start=int(r["n_pca"].iloc[0]), n_pca_final=int(r["n_pca"].iloc[-1]
                                                                                           + r["n_accepted"].iloc[-1]),
                         n_deform=int(r["n_deform"].iloc[0]), n_eval=int(len(e)), n_u=int(r["n_pending"].iloc[0]),
-                        v2v_cm=float(e[f"v2v_{kind}_cm"].mean()) if len(e) else math.nan,
-                        v2v_median_cm=float(e[f"v2v_{kind}_cm"].median()) if len(e) else math.nan,
-                        v2p_cm=float(e[f"v2p_{kind}_cm"].mean()) if len(e) else math.nan,
-                        v2v_round1_cm=float(first[f"v2v_{kind}_cm"].mean()) if len(first) else math.nan))
+                        v2v_cm=mean(e, "v2v_centred"),
+                        v2v_median_cm=float(e["v2v_centred" + suffix].median()) if len(e) else math.nan,
+                        v2v_raw_cm=mean(e, "v2v"), posed_v2v_cm=mean(e, "posed_v2v"), v2p_cm=mean(e, "v2p"),
+                        v2v_round1_cm=mean(first, "v2v_centred")))
     return out
 
 
@@ -327,7 +328,7 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
     """For the first eval scans: BLiSS (the arm's last round) timed per stage, and trimesh's nricp_amberg from
     BLiSS's projection (the same posed X0); v2v / v2p (cm) of both, canonical and posed. One row per scan in
     peer.parquet (scans already there are skipped)."""
-    from bliss_core.metrics import v2p_cm, v2v_cm
+    from bliss_core.metrics import posed_v2v_cm, v2p_cm, v2v_centred_cm, v2v_cm
     from bliss_core.peers import NricpConfig, register_nricp
     from bliss_core.synth import load_truth
     from bliss_core.workspace import load_scan
@@ -342,6 +343,8 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
     ids = sorted(set(evals["scan_id"]))[:n_scans]
     path = bench / "peer.parquet"
     old = _read_peer(path) if path.is_file() else pd.DataFrame(columns=["scan_id"])
+    if "bliss_v2v_centred_cm" not in old.columns:  # rows of versions before the centred metric and the posed
+        old = pd.DataFrame(columns=["scan_id"])  # frame fix: measured again
     rows = old.to_dict("records")
     log = get_run_logger()
     for scan_id in ids:
@@ -349,7 +352,8 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
             continue
         truth = load_truth(ws.truth_dir / f"{scan_id}.npz")
         canon, posed_truth = truth["canonical_verts"].astype(np.float64), truth["posed_verts"].astype(np.float64)
-        points = load_scan(ws, scan_id).points
+        scan = load_scan(ws, scan_id)
+        points = scan.points
         set_compute_threads(1)
         with kdtree_threads(1):
             reg = register_points(model, points)
@@ -358,15 +362,18 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
             seconds_score = time.perf_counter() - t
             peer = register_nricp(model.template, reg.x0, reg.fit_pose, points, NricpConfig(scan_points=peer_points,
                                                                                  steps=peer_steps))
-        rows.append(dict(scan_id=scan_id, round=last, n_points=len(points),
-                         bliss_v2v_cm=v2v_cm(reg.verts, canon), bliss_v2p_cm=v2p_cm(reg.verts, canon, faces),
-                         bliss_posed_v2v_cm=v2v_cm(reg.posed, posed_truth),
-                         peer_v2v_cm=v2v_cm(peer.canonical, canon), peer_v2p_cm=v2p_cm(peer.canonical, canon, faces),
-                         peer_posed_v2v_cm=v2v_cm(peer.posed, posed_truth),
-                         seconds_projection=reg.seconds_fit, seconds_deform=reg.seconds_deform, seconds_score=seconds_score,
-                         seconds_bliss=reg.seconds_fit + reg.seconds_deform + seconds_score, seconds_peer=peer.seconds))
-        log.info(f"peer on {scan_id}: BLiSS v2v {rows[-1]['bliss_v2v_cm']:.2f} cm in {rows[-1]['seconds_bliss']:.1f} s, "
-                 f"nricp_amberg {rows[-1]['peer_v2v_cm']:.2f} cm in {peer.seconds:.1f} s")
+        row = dict(scan_id=scan_id, round=last, n_points=len(points))
+        for who, canonical, posed in (("bliss", reg.verts, reg.posed), ("peer", peer.canonical, peer.posed)):
+            row.update({f"{who}_v2v_centred_cm": v2v_centred_cm(canonical, canon),
+                        f"{who}_v2v_cm": v2v_cm(canonical, canon), f"{who}_v2p_cm": v2p_cm(canonical, canon, faces),
+                        f"{who}_posed_v2v_cm": posed_v2v_cm(posed, scan, posed_truth)})
+        rows.append(dict(row, seconds_projection=reg.seconds_fit, seconds_deform=reg.seconds_deform,
+                         seconds_final_fit=reg.seconds_final_fit, seconds_score=seconds_score,
+                         seconds_bliss=reg.seconds_fit + reg.seconds_deform + reg.seconds_final_fit + seconds_score,
+                         seconds_peer=peer.seconds))
+        log.info(f"peer on {scan_id}: BLiSS v2v (centred) {row['bliss_v2v_centred_cm']:.2f} cm in "
+                 f"{rows[-1]['seconds_bliss']:.1f} s, nricp_amberg {row['peer_v2v_centred_cm']:.2f} cm in "
+                 f"{peer.seconds:.1f} s")
         _write_parquet(pd.DataFrame(rows), path)  # after each scan: an interrupted run keeps what is done
     return str(path)
 
@@ -423,12 +430,12 @@ def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame) -> list[dict]:
     for name in ("baseline_displacement", "baseline_edge"):
         r = _ratio(t2.get(name, {}).get("v2v_cm", math.nan), bliss)
         add(f"{ARM_TITLES[name]} at least 2x worse than BLiSS (v2v ratio >= 2)", r, r >= 2 if math.isfinite(r) else None)
-    po = rounds[rounds["arm"] == "pca_only"].sort_values("round")["v2v_pca_cm"].to_numpy()
+    po = rounds[rounds["arm"] == "pca_only"].sort_values("round")["v2v_centred_pca_cm"].to_numpy()
     improving = len(po) >= 2 and bool(np.all(np.diff(po) < 0))
     add("PCA only improving round over round (eval v2v per round)", " -> ".join(f"{v:.3f}" for v in po) or "n/a",
         improving if len(po) >= 2 else None)
     if len(peer):
-        r = _ratio(float(peer["peer_v2v_cm"].mean()), float(peer["bliss_v2v_cm"].mean()))
+        r = _ratio(float(peer["peer_v2v_centred_cm"].mean()), float(peer["bliss_v2v_centred_cm"].mean()))
         add("BLiSS ahead of trimesh nricp_amberg in v2v (peer / BLiSS > 1)", r, r > 1 if math.isfinite(r) else None)
         r = _ratio(float(peer["seconds_peer"].median()), float(peer["seconds_bliss"].median()))
         add("BLiSS at least 5x faster per scan than the peer (median seconds ratio >= 5)", r,
@@ -469,29 +476,33 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     for r in t2:
         r["vs_full"] = _ratio(r["v2v_cm"], full)
     md += ["## Table 2 analogue: v2v and v2p (cm) on R_EVAL", "",
-           "Last round of each arm; PCA only is scored on X0, the others on X' (the deformer's output). "
+           "Last round of each arm; v2v is the paper's (centred canonical), beside the raw canonical v2v and the "
+           "posed v2v in the scan's frame. PCA only is scored on X0, the others on the registration (the deformer's "
+           "X' after the final fit). "
            "|R_PCA| at the start and after the last round's acceptances. Arms run different numbers of rounds "
            "(see the scale), so the last column compares every arm after its first round.", "",
            markdown_table(t2, ["method", "rounds", "n_pca_start", "n_pca_final", "n_deform", "n_eval", "n_u", "v2v_cm",
-                               "v2v_median_cm", "v2p_cm", "vs_full", "v2v_round1_cm"],
+                               "v2v_median_cm", "v2v_raw_cm", "posed_v2v_cm", "v2p_cm", "vs_full", "v2v_round1_cm"],
                           ["method", "rounds", "R_PCA start", "R_PCA end", "R_DEFORM", "R_EVAL", "U", "v2v mean",
-                           "v2v median", "v2p mean", "v2v / FULL", "v2v mean, round 1"]),
+                           "v2v median", "raw v2v mean", "posed v2v mean", "v2p mean", "v2v / FULL",
+                           "v2v mean, round 1"]),
            "", "Paper (CAESAR, 429 registrations): FULL 0.87, BASELINE 1 3.11, BASELINE 2 3.26, PCA only 1.31, "
            "PCA + NJF 0.90 cm.", ""]
 
     # rounds of every arm
     md += ["## Rounds of every arm", "",
            markdown_table(rounds.sort_values(["arm", "round"]).to_dict("records"),
-                          ["arm", "round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_pca_cm", "v2v_deformer_cm",
-                           "seconds_total"]), ""]
+                          ["arm", "round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm",
+                           "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "seconds_total"]), ""]
 
     # Figure 3
     main = next((a.name for a in done if a.name == "pca_njf"), done[0].name)
     panels = {}
     for n in sorted(evals.loc[evals["arm"] == main, "round"].unique()):
         e = evals[(evals["arm"] == main) & (evals["round"] == n)]
-        panels[f"round {n}"] = {"PCA only (X0)": e["v2v_pca_cm"].tolist(), "PCA + deformer (X')": e["v2v_deformer_cm"].tolist()}
-    _write_png(render_histograms(panels, xlabel="eval v2v (cm)", title=f"{main}: eval v2v per round"),
+        panels[f"round {n}"] = {"PCA only (X0)": e["v2v_centred_pca_cm"].tolist(),
+                                "registration": e["v2v_centred_cm"].tolist()}
+    _write_png(render_histograms(panels, xlabel="eval v2v, centred (cm)", title=f"{main}: eval v2v per round"),
                bench_dir / "fig3_histograms.png")
     md += ["## Figure 3 analogue", "", f"Eval v2v per round ({main}):", "", "![histograms](fig3_histograms.png)", ""]
     if heat:
@@ -511,19 +522,19 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     peer_path = bench_dir / "peer.parquet"
     peer = _read_peer(peer_path) if peer_path.is_file() else pd.DataFrame()
     if len(peer):
-        summary = [dict(method=f"BLiSS PCA + NJF (round {int(peer['round'].iloc[0])})", v2v_cm=peer["bliss_v2v_cm"].mean(),
-                        v2p_cm=peer["bliss_v2p_cm"].mean(), posed_v2v_cm=peer["bliss_posed_v2v_cm"].mean(),
-                        seconds=peer["seconds_bliss"].median()),
-                   dict(method="trimesh nricp_amberg from the same projection", v2v_cm=peer["peer_v2v_cm"].mean(),
-                        v2p_cm=peer["peer_v2p_cm"].mean(), posed_v2v_cm=peer["peer_posed_v2v_cm"].mean(),
-                        seconds=peer["seconds_peer"].median())]
+        summary = [dict({k: peer[f"{who}_{k}"].mean() for k in ("v2v_centred_cm", "v2v_cm", "v2p_cm", "posed_v2v_cm")},
+                        method=method, seconds=peer[f"seconds_{who}"].median())
+                   for who, method in (("bliss", f"BLiSS PCA + NJF + final fit (round {int(peer['round'].iloc[0])})"),
+                                       ("peer", "trimesh nricp_amberg from the same projection"))]
         md += ["## Peer: trimesh nricp_amberg", "",
                f"{len(peer)} eval scans. The peer deforms BLiSS's posed X0 (the same starting alignment) onto "
                f"{scale.peer_points or 'all'} scan points (`use_faces=False`); its canonical result is un-posed with "
-               "X0's skinning transforms. Seconds: BLiSS per scan = projection + NJF + score (median); peer = "
-               "nricp_amberg alone (median), on top of the projection it starts from.", "",
-               markdown_table(summary, ["method", "v2v_cm", "v2p_cm", "posed_v2v_cm", "seconds"],
-                              ["method", "v2v (cm)", "v2p (cm)", "posed v2v (cm)", "s / scan"]), ""]
+               "X0's skinning transforms. Seconds: BLiSS per scan = projection + NJF + final fit + score (median); "
+               "peer = nricp_amberg alone (median), on top of the projection it starts from. v2v is the paper's "
+               "(centred canonical); posed v2v is in the scan's frame.", "",
+               markdown_table(summary, ["method", "v2v_centred_cm", "v2v_cm", "v2p_cm", "posed_v2v_cm", "seconds"],
+                              ["method", "v2v (cm)", "raw canonical v2v (cm)", "v2p (cm)", "posed v2v (cm)",
+                               "s / scan"]), ""]
 
     # label efficiency
     label = [a for a in done if a.setup == "label" or a.name == "pca_njf"]
@@ -531,12 +542,13 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     for a in sorted(label, key=lambda a: a.fraction):
         r = rounds[rounds["arm"] == a.name].sort_values("round")
         series[f"{a.name} (start {int(r['n_pca'].iloc[0])} + {int(r['n_deform'].iloc[0])})"] = (
-            r["round"].tolist(), r["v2v_deformer_cm"].tolist())
+            r["round"].tolist(), r["v2v_centred_cm"].tolist())
         rows += [dict(arm=a.name, start=f"{int(r['n_pca'].iloc[0])} + {int(r['n_deform'].iloc[0])}", round=int(x.round),
-                      n_pca=int(x.n_pca), v2v_deformer_cm=x.v2v_deformer_cm, v2v_pca_cm=x.v2v_pca_cm) for x in r.itertuples()]
+                      n_pca=int(x.n_pca), v2v_centred_cm=x.v2v_centred_cm, v2v_centred_pca_cm=x.v2v_centred_pca_cm)
+                 for x in r.itertuples()]
     if rows:
         _write_parquet(pd.DataFrame(rows), bench_dir / "label_efficiency.parquet")
-        _write_png(render_lines(series, xlabel="round", ylabel="eval v2v, PCA + NJF (cm)",
+        _write_png(render_lines(series, xlabel="round", ylabel="eval v2v (centred), PCA + NJF (cm)",
                                 title="label efficiency: fewer starting registrations"),
                    bench_dir / "label_efficiency.png")
         md += ["## Label efficiency", "",
@@ -547,7 +559,8 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     speed = []
     if len(peer):
         for col, what in (("seconds_projection", "projection g (pose + shape fit)"), ("seconds_deform", "deformer inference"),
-                          ("seconds_score", "scoring (Chamfer)"), ("seconds_bliss", "per scan total (g + f + score)")):
+                          ("seconds_final_fit", "final fit"), ("seconds_score", "scoring (Chamfer)"),
+                          ("seconds_bliss", "per scan total (g + f + final fit + score)")):
             speed.append(dict(stage=what, median_s=float(peer[col].median()), n=len(peer), source="peer.parquet"))
     main_rounds = rounds[rounds["arm"] == main]
     speed.append(dict(stage="PCA rebuild per round", median_s=float(main_rounds["seconds_pca"].median()),

@@ -21,13 +21,17 @@ from bliss_core.workspace import Workspace
 from flows._runtime import artifact_key, cpu_count, latest_round, plain, png_data_url
 from tasks import evaluate_scan
 
-FIGURES = ("v2v_pca_cm", "v2v_deformer_cm", "v2p_pca_cm", "v2p_deformer_cm")
+FIGURES = ("v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_pca_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm",
+           "v2p_pca_cm", "v2p_cm")
+"""Per-scan figures (`tables.EVALUATIONS`), in pairs: PCA only (X0), then the registration."""
+ROWS = (("v2v, the paper's (centred canonical)", "v2v_centred"), ("posed v2v, scan frame", "posed_v2v"),
+        ("raw canonical v2v", "v2v"), ("v2p", "v2p"))
 
 
 @flow(name="evaluate", task_runner=ThreadPoolTaskRunner(max_workers=cpu_count()))
 def evaluate(workspace: str, round: int | None = None) -> dict:
     """Evaluate round `round` (default: the latest completed one) on the eval split; returns the means and
-    medians of v2v / v2p (cm) for PCA only and PCA + deformer, and the number of scans."""
+    medians (cm) of the figures in FIGURES, for PCA only and the registration, and the number of scans."""
     log = get_run_logger()
     ws = Workspace.open(workspace)
     number = latest_round(ws, round)
@@ -47,14 +51,15 @@ def evaluate(workspace: str, round: int | None = None) -> dict:
         summary[f"mean_{key}"] = float(values.mean()) if len(values) else None
         summary[f"median_{key}"] = float(np.median(values)) if len(values) else None
     lines = [f"# Evaluation of round {number} on {len(ok)} held-out scans", "",
-             "| figure | PCA only | PCA + deformer |", "|---|---|---|"]
-    for metric in ("v2v", "v2p"):
+             "| figure | PCA only (X0) | registration |", "|---|---|---|"]
+    for label, metric in ROWS:
         for stat in ("mean", "median"):
-            a, b = summary[f"{stat}_{metric}_pca_cm"], summary[f"{stat}_{metric}_deformer_cm"]
-            lines.append(f"| {stat} {metric} (cm) | {a:.3f} | {b:.3f} |" if a is not None else
-                         f"| {stat} {metric} (cm) | n/a | n/a |")
-    png = render_histogram_png({"PCA only": [r["v2v_pca_cm"] for r in ok], "PCA + deformer": [r["v2v_deformer_cm"] for r in ok]},
-                               xlabel="v2v (cm)", title=f"round {number}: held-out v2v error")
+            a, b = summary[f"{stat}_{metric}_pca_cm"], summary[f"{stat}_{metric}_cm"]
+            lines.append(f"| {stat} {label} (cm) | {a:.3f} | {b:.3f} |" if a is not None else
+                         f"| {stat} {label} (cm) | n/a | n/a |")
+    png = render_histogram_png({"PCA only": [r["v2v_centred_pca_cm"] for r in ok],
+                                "registration": [r["v2v_centred_cm"] for r in ok]},
+                               xlabel="v2v, centred (cm)", title=f"round {number}: held-out v2v error")
     ws.reports_dir.mkdir(exist_ok=True)
     (ws.reports_dir / f"evaluation-round-{number:03d}.png").write_bytes(png)
     md = "\n".join(lines)
@@ -64,7 +69,8 @@ def evaluate(workspace: str, round: int | None = None) -> dict:
                              description=f"evaluation of round {number} of {ws.root}")
     create_table_artifact(table=[plain({k: r[k] for k in ("scan_id", *FIGURES)}) for r in ok],
                           key=artifact_key(ws, "evaluation", "scans"), description="per-scan evaluation")
-    if summary["mean_v2v_pca_cm"] is not None:
-        log.info(f"round {number}: held-out v2v {summary['mean_v2v_pca_cm']:.2f} cm with PCA only, "
-                 f"{summary['mean_v2v_deformer_cm']:.2f} cm with PCA + deformer (mean over {len(ok)} scans)")
+    if summary["mean_v2v_centred_pca_cm"] is not None:
+        log.info(f"round {number}: held-out v2v (centred) {summary['mean_v2v_centred_pca_cm']:.2f} cm with PCA only, "
+                 f"{summary['mean_v2v_centred_cm']:.2f} cm registered; posed {summary['mean_posed_v2v_cm']:.2f} cm "
+                 f"(means over {len(ok)} scans)")
     return plain(summary)

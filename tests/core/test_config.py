@@ -48,13 +48,18 @@ class TestBlissConfig:
 
 
     def test_digest_of_the_default_settings_is_stable(self):
-        """Digests key every stored result: these are the digests of versions before the one deformer setting,
-        so existing workspaces keep their results."""
-        assert BlissConfig().digest() == "f688f7f2c375a4a0"
-        assert BlissConfig(deformer="none").digest() == "a16ceb4d8c4ab4af"
-        assert BlissConfig(deformer="edge").digest() == "46aed390207a5e34"
-        assert BlissConfig(deformer="displacement").digest() == "f669059a11b3b3ff"
-        assert BlissConfig(k=8, deformer="none").digest() == "350b254bf6143614"
+        """Digests key every stored result. A round recorded before the final fit existed (no `final_fit` in
+        its round.json) ran without it and keeps the digest it had; the default settings now include it."""
+        old = {k: v for k, v in BlissConfig().to_dict().items() if k != "final_fit"}
+        assert BlissConfig.recorded(old).digest() == "f688f7f2c375a4a0"
+        assert BlissConfig.recorded(dict(old, deformer="none")).digest() == "a16ceb4d8c4ab4af"
+        assert BlissConfig.recorded(dict(old, deformer="edge")).digest() == "46aed390207a5e34"
+        assert BlissConfig.recorded(dict(old, k=8, deformer="none")).digest() == "350b254bf6143614"
+        assert not BlissConfig.recorded(old).final_fit.enabled
+        assert BlissConfig().digest() == "b9e8f34a9bc2d1a9"
+        assert BlissConfig(deformer="none").digest() == "c5312d440b830083"
+        assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
+        assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 
     def test_settings_of_older_versions_load(self):
         """round.json of older versions: use_njf false is the "none" deformer; use_njf true keeps `deformer`."""

@@ -6,6 +6,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -32,7 +33,8 @@ def scan_row(scan_id="a", **kw):
 
 def round_row(round_=1, **kw):
     row = dict(round=round_, n_pca=100, n_deform=100, n_pending=800, threshold_mm=4.2, n_accepted=120,
-               v2v_pca_cm=1.31, v2v_deformer_cm=None, seconds_pca=1.0, seconds_deform=2.0,
+               v2v_centred_pca_cm=1.2, v2v_centred_cm=0.9, posed_v2v_cm=1.0,
+               v2v_pca_cm=1.31, v2v_cm=None, seconds_pca=1.0, seconds_deform=2.0,
                seconds_register=3.0, seconds_total=6.0)
     row.update(kw)
     return row
@@ -42,8 +44,8 @@ def test_every_schema_names_itself_and_has_units_in_float_columns():
     for name, schema in tables.SCHEMAS.items():
         assert tables.table_name(schema) == name
         assert tables.schema_for(name) is schema
-    assert "chamfer_mm" in tables.SCORES.names and "v2v_deformer_cm" in tables.ROUNDS.names
-    assert tables.ROUNDS.field("v2v_deformer_cm").nullable
+    assert "chamfer_mm" in tables.SCORES.names and "v2v_centred_cm" in tables.ROUNDS.names
+    assert tables.ROUNDS.field("v2v_cm").nullable
     assert not tables.SCORES.field("chamfer_mm").nullable
 
 
@@ -114,14 +116,23 @@ def test_schema_mismatch_names_table_and_column(tmp_path, row, match):
     assert not any(tmp_path.iterdir())  # nothing written, not even a temp file
 
 
-def test_tables_of_older_versions_read_with_their_columns_renamed(tmp_path):
-    """v2v_njf_cm / v2p_njf_cm of older versions are read as v2v_deformer_cm / v2p_deformer_cm."""
-    old = tables.to_arrow("rounds", [round_row(1, v2v_deformer_cm=0.9)])
-    old = old.rename_columns([tables.RENAMED_COLUMNS.get(n, n) if n != "v2v_deformer_cm" else "v2v_njf_cm"
-                              for n in old.schema.names])
+@pytest.mark.parametrize("old_name", ["v2v_njf_cm", "v2v_deformer_cm"])
+def test_tables_of_older_versions_read_with_their_columns_renamed(tmp_path, old_name):
+    """A rounds table as versions before the final fit wrote it: the registration's raw v2v under its old
+    name (then the deformer's X' was the registration), and no centred or posed columns: they read as null."""
+    old = pa.table({"round": pa.array([1], pa.int32()), "n_pca": [100], "n_deform": [100], "n_pending": [800],
+                    "threshold_mm": [4.2], "n_accepted": [120], "v2v_pca_cm": [1.31], old_name: [0.9],
+                    "seconds_pca": [1.0], "seconds_deform": [2.0], "seconds_register": [3.0], "seconds_total": [6.0]})
     pq.write_table(old, tmp_path / "rounds.parquet")
     df = tables.read_table(tmp_path / "rounds.parquet", "rounds")
-    assert df["v2v_deformer_cm"].iloc[0] == 0.9 and "v2v_njf_cm" not in df.columns
+    assert df["v2v_cm"].iloc[0] == 0.9 and old_name not in df.columns
+    assert df["v2v_centred_cm"].isna().all() and df["posed_v2v_cm"].isna().all()
+
+
+def test_a_table_missing_a_required_column_is_refused(tmp_path):
+    pq.write_table(tables.to_arrow("scores", [score_row()]).drop(["threshold_mm"]), tmp_path / "scores.parquet")
+    with pytest.raises(WorkspaceError, match="threshold_mm"):
+        tables.read_table(tmp_path / "scores.parquet", "scores")
 
 
 def test_dataframe_missing_column_is_rejected(tmp_path):
@@ -131,11 +142,11 @@ def test_dataframe_missing_column_is_rejected(tmp_path):
 
 
 def test_nullable_column_survives_dataframe_round_trip(tmp_path):
-    path = tables.write_table("rounds", [round_row(1), round_row(2, v2v_deformer_cm=0.9)], tmp_path / "rounds.parquet")
+    path = tables.write_table("rounds", [round_row(1), round_row(2, v2v_cm=0.9)], tmp_path / "rounds.parquet")
     df = tables.read_table(path, "rounds")
-    assert np.isnan(df["v2v_deformer_cm"].iloc[0]) and df["v2v_deformer_cm"].iloc[1] == 0.9
+    assert np.isnan(df["v2v_cm"].iloc[0]) and df["v2v_cm"].iloc[1] == 0.9
     tables.write_table("rounds", df, path)  # NaN read back -> null again, not a NaN value
-    assert pq.read_table(path).column("v2v_deformer_cm").null_count == 1
+    assert pq.read_table(path).column("v2v_cm").null_count == 1
     # a nullable column may be left out of rows entirely
     row = round_row(3)
     del row["v2v_pca_cm"]

@@ -71,14 +71,15 @@ def test_baseline_arms_train_no_njf_and_record_their_deformer(benchmarked):
     # the baselines move X' off X0: their eval X' differs from the PCA fit
     evals = pd.read_parquet(ws / "reports" / "benchmark" / "evaluations.parquet")
     base = evals[evals["arm"] == "baseline_edge"]
-    assert (base["v2v_deformer_cm"] != base["v2v_pca_cm"]).all()
+    assert (base["v2v_centred_deformer_cm"] != base["v2v_centred_pca_cm"]).all()
 
 
 def test_peer_speed_diversity_and_targets_have_numbers(benchmarked):
     ws, _ = benchmarked
     bench = ws / "reports" / "benchmark"
     peer = pd.read_parquet(bench / "peer.parquet")
-    for col in ("bliss_v2v_cm", "peer_v2v_cm", "peer_v2p_cm", "seconds_bliss", "seconds_peer", "seconds_projection"):
+    for col in ("bliss_v2v_centred_cm", "bliss_posed_v2v_cm", "peer_v2v_centred_cm", "peer_v2p_cm", "seconds_bliss",
+                "seconds_peer", "seconds_projection", "seconds_final_fit"):
         assert peer[col].map(math.isfinite).all() and (peer[col] > 0).all(), col
     div = pd.read_parquet(bench / "table4_diversity.parquet").set_index("space")
     assert div.shape == (3, 3) and (div.to_numpy() > 0).all()

@@ -37,7 +37,9 @@ def test_bootstrap_grows_the_shape_space_and_fills_every_table(bootstrapped, tin
     assert first.n_pca == 12 and first.n_deform == 4 and first.n_pending == 6 and first.n_accepted >= 1
     assert rounds.loc[2].n_pca == 12 + first.n_accepted  # R_PCA grows by what round 1 accepted
     assert rounds.loc[2].n_pending == 6 - first.n_accepted
-    assert (rounds.threshold_mm <= 20.0).all() and rounds.v2v_pca_cm.notna().all() and rounds.v2v_deformer_cm.notna().all()
+    assert (rounds.threshold_mm <= 20.0).all()
+    for column in ("v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm"):
+        assert rounds[column].notna().all(), column
 
     scores = t["scores"]
     assert (scores["round"] == 1).sum() == 6
@@ -176,9 +178,9 @@ def test_evaluate_reports_pca_only_and_pca_plus_njf(bootstrapped, tmp_path):
     summary = evaluate(str(ws))
     rounds = tables.read_table(ws / "tables" / "rounds.parquet", "rounds").set_index("round")
     assert summary["round"] == 2 and summary["n_scans"] == 4
-    assert summary["mean_v2v_pca_cm"] == pytest.approx(rounds.loc[2, "v2v_pca_cm"])
-    assert summary["mean_v2v_deformer_cm"] == pytest.approx(rounds.loc[2, "v2v_deformer_cm"])
-    assert 0 < summary["mean_v2p_deformer_cm"] < summary["mean_v2v_deformer_cm"]
+    for name in ("v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm"):
+        assert summary[f"mean_{name}"] == pytest.approx(rounds.loc[2, name]), name
+    assert 0 < summary["mean_v2p_cm"] < summary["mean_v2v_cm"]
     assert (ws / "reports" / "evaluation-round-002.md").is_file()
 
 

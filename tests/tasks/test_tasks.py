@@ -148,7 +148,10 @@ def test_commit_is_idempotent(pca_round):
 def test_evaluate_scan_compares_with_the_truth(pca_round):
     ws = pca_round["ws"]
     row = evaluate_scan.fn(str(ws), 1, pca_round["plan"]["eval"][0])
-    assert row["status"] == "ok" and 0 < row["v2v_pca_cm"] < 20 and row["v2v_deformer_cm"] == row["v2v_pca_cm"]
+    assert row["status"] == "ok" and 0 < row["v2v_pca_cm"] < 20
+    assert row["v2v_centred_deformer_cm"] == row["v2v_centred_pca_cm"]  # PCA only: X' = X0, then the final fit
+    assert 0 < row["v2v_centred_cm"] < 20 and 0 < row["posed_v2v_cm"] < 20 and 0 < row["posed_v2v_pca_cm"] < 20
+    assert row["v2v_centred_pca_cm"] <= row["v2v_pca_cm"] + 1e-9  # centring removes the shift, at best
     assert 0 < row["v2p_pca_cm"] <= row["v2v_pca_cm"]
     assert len(tables.read_table(ws / "tables" / "evaluations.parquet", EVALUATIONS)) == 1
     assert evaluate_scan.fn(str(ws), 1, pca_round["plan"]["eval"][0])["reused"]

@@ -153,6 +153,9 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a FitConfig setting (a Python literal)")
+    p.add_argument("--demo", action="store_true",
+                   help="instead: project every scan of the workspace outside registered_pca (what round 1 scores) "
+                        "and list the fits over 15 mm Chamfer with the body's height")
     args = p.parse_args()
     from bliss_core import tables
     from bliss_core.fit import FitConfig, FitModel, project_scan
@@ -175,6 +178,8 @@ def main() -> None:
     model = FitModel(template, space, cfg)
     print(f"# PCA of {len(train)} registered_pca truths of {args.workspace} (k=11); heights "
           f"{min(map(height_of, train)):.2f}-{max(map(height_of, train)):.2f} m; FitConfig overrides {overrides}")
+    if args.demo:
+        return demo(ws, scans, model, cfg)
     names, layouts = args.bodies.split(","), args.layouts.split(",")
     data = generate(template, names, layouts, args.seed, DATA / "cache" / "bm_tails")
     arms, legs = limb_masks(template)
@@ -199,6 +204,40 @@ def main() -> None:
     print(f"# {len(rows)} scans: failures {int(v['fail'].sum())}, flagged not converged {int((~v['converged']).sum())}; "
           f"median / max fit Chamfer {np.median(v['chamfer']):.2f} / {v['chamfer'].max():.2f} mm; median / max posed "
           f"v2v {np.median(v['posed']):.2f} / {v['posed'].max():.2f} cm; median seconds {np.median(v['seconds']):.2f}")
+
+
+def demo(ws, scans, model, cfg) -> None:
+    from bliss_core.metrics import v2v_cm
+    from bliss_core.synth import load_truth
+    from bliss_core.workspace import load_scan
+
+    rows = []
+    for sid, split in zip(scans.scan_id, scans.split):
+        if split == "registered_pca":
+            continue
+        scan, gt = load_scan(ws, sid), load_truth(ws.truth_dir / f"{sid}.npz")
+        r = project_scan_timed(model, scan.points)
+        rows.append(dict(sid=sid, split=split, height=height_of(gt["canonical_verts"]), chamfer=r.fit_chamfer_mm,
+                         converged=r.converged, seconds=r.seconds,
+                         posed=v2v_cm(r.posed, scan.into_pipeline(gt["posed_verts"]))))
+    print(f"{'scan':11s} {'split':17s} {'height':>6s} {'chamf_mm':>8s} {'conv':>4s} {'posed_cm':>8s}")
+    for r in sorted(rows, key=lambda r: -r["chamfer"]):
+        if r["chamfer"] > 15.0 or r["posed"] > 3.0:
+            print(f"{r['sid']:11s} {r['split']:17s} {r['height']:6.3f} {r['chamfer']:8.2f} "
+                  f"{'yes' if r['converged'] else 'no':>4s} {r['posed']:8.2f}")
+    v = {k: np.array([r[k] for r in rows]) for k in ("chamfer", "posed", "seconds", "height")}
+    tall = v["height"] >= 1.9
+    print(f"# {len(rows)} scans: fits over 15 mm {int((v['chamfer'] > 15).sum())}, flagged not converged "
+          f"{sum(not r['converged'] for r in rows)}; fit Chamfer median / max {np.median(v['chamfer']):.2f} / "
+          f"{v['chamfer'].max():.2f} mm; bodies >= 1.9 m: {int(tall.sum())}, their median fit Chamfer "
+          f"{np.median(v['chamfer'][tall]):.2f} mm; posed v2v median / max {np.median(v['posed']):.2f} / "
+          f"{v['posed'].max():.2f} cm; median seconds {np.median(v['seconds']):.2f}")
+
+
+def project_scan_timed(model, points):
+    from bliss_core.fit import project_scan
+
+    return project_scan(model, points)
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ class FitConfig:
     fine_prior_scale: float = 0.1  # priors are scaled by this in the fine stage (they guide, then let go)
     rigid_iterations: int = 2  # first iterations move only the body as a whole (translation, root, betas)
     max_rotation_step: float = 0.25  # radians: a larger step is scaled down (a trust region on rotations)
+    max_shape_step: float = 1.0  # whitened units: a longer step of the betas is scaled down (a trust region)
     upright_prior_weight: float = 1.0
     shape_prior_weight: float = 0.02  # on whitened betas (units of each component's std)
     damping: float = 1e-3  # initial Levenberg-Marquardt damping, relative to the diagonal
@@ -390,17 +391,108 @@ def _check_scan(points) -> np.ndarray:
     return points
 
 
-def _initial_state(m: FitModel, scan: np.ndarray, yaw: float) -> _State:
+def scan_height(scan: np.ndarray) -> float:
+    """Robust vertical extent (m) of a scan: from its lowest point to its top, the top taken below the few
+    highest points (a stray outlier over the head does not count)."""
+    z = scan[:, 2]
+    rank = len(z) - 1 - min(len(z) - 1, max(2, len(z) // 5000))  # 2e-4 of the points (20 of 100k) above it
+    return float(np.partition(z, rank)[rank] - z.min())
+
+
+def _height_betas(m: FitModel, s: _State, height: float, rounds: int = 2) -> np.ndarray:
+    """Whitened betas of smallest norm whose A-posed body (the state's rotations) is `height` tall.
+
+    At fixed rotations the posed vertices are linear in the betas, so the vertical extent (top vertex minus
+    bottom vertex) is linear too once those two vertices are chosen: d z_v / d beta = sum_g w_g(v)
+    (R_g basis_v + d t_g / d beta)_z. The smallest-norm solution of one linear equation is the prior's most
+    likely body of that height (whitened betas: an isotropic Gaussian). Re-chosen extreme vertices, twice.
+    """
+    betas = s.betas.copy()
+    for _ in range(rounds):
+        trial = _State(s.rot, s.transl, betas)
+        posed = _evaluate(m, trial)
+        z = posed.verts[:, 2]
+        top, bottom = int(z.argmax()), int(z.argmin())
+        dt = _translation_shape_derivative(m, posed)  # (G, 3, K)
+        grad = []
+        for v in (top, bottom):
+            r_z = np.einsum("g,gj->j", m.weights[v], posed.glob_r[:, 2, :])  # blended third row
+            grad.append(r_z @ m.basis[v] + m.weights[v] @ dt[:, 2, :])
+        g = grad[0] - grad[1]
+        betas = betas + g * (height - (z[top] - z[bottom])) / max(float(g @ g), 1e-12)
+    return betas
+
+
+def _initial_state(m: FitModel, scan: np.ndarray, yaw: float, height: float | None = None) -> _State:
+    """The A-pose turned by `yaw`, standing on the scan's lowest point, centred on the scan horizontally;
+    with `height` (m), shaped to that A-posed height (see `_height_betas`), else the mean body."""
     k = m.space.n_components
     rot = m.a_pose_rot.copy()
     rot[0] = Rotation.from_euler("z", yaw).as_matrix()
     s = _State(rot, np.zeros(3), np.zeros(k))
+    if height is not None:
+        s.betas = _height_betas(m, s, height)
     verts = _evaluate(m, s).verts
     lo, hi = np.percentile(scan, [1, 99], axis=0)
     s.transl = np.array([(lo[0] + hi[0]) / 2 - (verts[:, 0].min() + verts[:, 0].max()) / 2,
                          (lo[1] + hi[1]) / 2 - (verts[:, 1].min() + verts[:, 1].max()) / 2,
                          scan[:, 2].min() - verts[:, 2].min()])
+    s.transl[:2] += _horizontal_shift(verts + s.transl, scan)
+    _choose_arm_angles(m, s, scan)
     return s
+
+
+ARM_DOWN_DEG = (30.0, 45.0, 60.0, 70.0)  # initial angles of the upper arms below horizontal that are tried
+
+
+def _capped_chamfer(verts: np.ndarray, scan: np.ndarray, scan_tree: KDTree, cap: float = 0.08) -> float:
+    """Two-sided mean of squared nearest-neighbour distances, each capped at `cap` (a placement score that a
+    far part or a few outliers cannot dominate); `verts` is a subset of the model's vertices."""
+    d_m, _ = scan_tree.query(verts, k=1)
+    d_s, _ = KDTree(verts).query(scan, k=1)
+    return float(np.mean(np.minimum(d_m, cap) ** 2) + np.mean(np.minimum(d_s, cap) ** 2))
+
+
+def _choose_arm_angles(m: FitModel, s: _State, scan: np.ndarray) -> None:
+    """Start each upper arm at the angle of ARM_DOWN_DEG whose posed model overlays the scan best.
+
+    Scan poses hold the arms 30-70 degrees below horizontal; from the A-pose's 45 degrees, an arm held 60+
+    degrees down starts 15-20 cm off its scan points, and the iterations pull the hand onto the hips or the
+    torso (the pose prior, centred on the A-pose, pulls the same way). One side at a time, the other fixed."""
+    names = list(FIT_BONES)
+    step = max(1, m.template.n_verts // 1500)
+    tree = KDTree(scan)
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        g = names.index(f"upperarm01.{side}")
+        options = []
+        for angle in ARM_DOWN_DEG:
+            s.rot[g] = Rotation.from_rotvec([0.0, sign * np.radians(angle), 0.0]).as_matrix()
+            options.append((_capped_chamfer(_evaluate(m, s).verts[::step], scan, tree), angle))
+        best = min(options)[1]
+        s.rot[g] = Rotation.from_rotvec([0.0, sign * np.radians(best), 0.0]).as_matrix()
+
+
+def _horizontal_shift(verts: np.ndarray, scan: np.ndarray, reach: float = 0.24, step: float = 0.08,
+                      cap: float = 0.08) -> np.ndarray:
+    """(2,) horizontal shift of the model `verts` that best overlays `scan`: a grid search (+-reach, then a
+    finer grid around the best) of a two-sided Chamfer with squared distances capped at `cap`.
+
+    The bounding-box placement can be 10-25 cm off in depth (a belly, arms across the world axes) and from
+    there the Gauss-Newton steps, whose correspondences are wrong, do not find the way: the betas absorb
+    the offset instead (a flattened torso). Costs ~25 ms: fixed KD-trees, the shift moves the queries."""
+    model = verts[:: max(1, len(verts) // 1500)]
+    model_tree, scan_tree = KDTree(model), KDTree(scan)
+
+    def cost(shift):  # _capped_chamfer with fixed trees: the shift moves the queries
+        d_m, _ = scan_tree.query(model + shift, k=1)
+        d_s, _ = model_tree.query(scan - shift, k=1)
+        return np.mean(np.minimum(d_m, cap) ** 2) + np.mean(np.minimum(d_s, cap) ** 2)
+
+    best = np.zeros(3)
+    for h, n in ((step, int(round(reach / step))), (step / 4, 2)):
+        grid = [best + [dx * h, dy * h, 0.0] for dx in range(-n, n + 1) for dy in range(-n, n + 1)]
+        best = min(grid, key=cost)
+    return best[:2]
 
 
 def facing_candidates(scan: np.ndarray) -> list[float]:
@@ -419,7 +511,7 @@ def _free_parameters(m: FitModel, rigid: bool) -> np.ndarray:
     n_params = 3 + 3 * n_groups + k
     if not rigid:
         return np.arange(n_params)
-    return np.r_[0:6, 3 + 3 * n_groups:n_params]
+    return np.r_[0:6]
 
 
 def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid=()):
@@ -448,6 +540,9 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
             biggest = np.abs(step[3:3 + n_rot]).max()
             if biggest > cfg.max_rotation_step:
                 step *= cfg.max_rotation_step / biggest
+            shape_step = np.linalg.norm(step[3 + n_rot:])
+            if shape_step > cfg.max_shape_step:
+                step *= cfg.max_shape_step / shape_step
             trial = _apply_step(m, s, posed, step)
             trial_posed = _evaluate(m, trial)
             trial_match = _match(trial_posed, stage)
@@ -486,8 +581,9 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None) -> Fi
 
     # facing: start the coarse stage from each candidate, continue the one with the lower energy
     best = None
+    height = scan_height(scan)
     for yaw in facing_candidates(coarse):
-        state, _, energy, _ = _iterate(model, _initial_state(model, coarse, yaw), coarse_stage, facing_radii,
+        state, _, energy, _ = _iterate(model, _initial_state(model, coarse, yaw, height), coarse_stage, facing_radii,
                                        cfg, rigid)
         if best is None or energy < best[1]:
             best = (state, energy)

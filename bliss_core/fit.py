@@ -252,12 +252,16 @@ def _vertex_rows(m: FitModel, posed: _Posed) -> np.ndarray:
 
 def _translation_shape_derivative(m: FitModel, posed: _Posed) -> np.ndarray:
     """d t_g / d beta (G, 3, K): t_g = t + sum_{c on the path to g} (R_parent(c) - R_c) j_c, joints linear in beta."""
+    return _translation_shape_derivative_of(m, posed.glob_r)
+
+
+def _translation_shape_derivative_of(m: FitModel, glob_r: np.ndarray) -> np.ndarray:
     n_groups = len(m.bones)
     eye = np.eye(3)
     contrib = np.empty((n_groups, 3, m.joint_basis.shape[-1]))
     for c in range(n_groups):
-        parent_r = eye if m.parent[c] < 0 else posed.glob_r[m.parent[c]]
-        contrib[c] = (parent_r - posed.glob_r[c]) @ m.joint_basis[c]
+        parent_r = eye if m.parent[c] < 0 else glob_r[m.parent[c]]
+        contrib[c] = (parent_r - glob_r[c]) @ m.joint_basis[c]
     # sum over ancestors-or-self of g
     return np.einsum("cg,cik->gik", m.in_subtree.astype(float), contrib)
 
@@ -408,15 +412,16 @@ def _height_betas(m: FitModel, s: _State, height: float, rounds: int = 2) -> np.
     likely body of that height (whitened betas: an isotropic Gaussian). Re-chosen extreme vertices, twice.
     """
     betas = s.betas.copy()
+    everything = np.arange(m.template.n_verts)
+    # the rotations are fixed, so are the global rotations (joints move with the betas, rotations do not)
+    glob_r, _ = _chain(m, s.rot, m.joint_mean, s.transl)
+    dt = _translation_shape_derivative_of(m, glob_r)  # (G, 3, K)
     for _ in range(rounds):
-        trial = _State(s.rot, s.transl, betas)
-        posed = _evaluate(m, trial)
-        z = posed.verts[:, 2]
+        z = _posed_subset(m, _State(s.rot, s.transl, betas), everything)[:, 2]
         top, bottom = int(z.argmax()), int(z.argmin())
-        dt = _translation_shape_derivative(m, posed)  # (G, 3, K)
         grad = []
         for v in (top, bottom):
-            r_z = np.einsum("g,gj->j", m.weights[v], posed.glob_r[:, 2, :])  # blended third row
+            r_z = np.einsum("g,gj->j", m.weights[v], glob_r[:, 2, :])  # blended third row
             grad.append(r_z @ m.basis[v] + m.weights[v] @ dt[:, 2, :])
         g = grad[0] - grad[1]
         betas = betas + g * (height - (z[top] - z[bottom])) / max(float(g @ g), 1e-12)
@@ -432,66 +437,75 @@ def _initial_state(m: FitModel, scan: np.ndarray, yaw: float, height: float | No
     s = _State(rot, np.zeros(3), np.zeros(k))
     if height is not None:
         s.betas = _height_betas(m, s, height)
-    verts = _evaluate(m, s).verts
+    verts = _posed_subset(m, s, np.arange(m.template.n_verts))
     lo, hi = np.percentile(scan, [1, 99], axis=0)
     s.transl = np.array([(lo[0] + hi[0]) / 2 - (verts[:, 0].min() + verts[:, 0].max()) / 2,
                          (lo[1] + hi[1]) / 2 - (verts[:, 1].min() + verts[:, 1].max()) / 2,
                          scan[:, 2].min() - verts[:, 2].min()])
-    s.transl[:2] += _horizontal_shift(verts + s.transl, scan)
-    _choose_arm_angles(m, s, scan)
+    if height is not None:  # the searched start (see _horizontal_shift, _choose_arm_angles)
+        sub = scan[:: max(1, len(scan) // PLACEMENT_POINTS[1])]
+        tree = KDTree(sub)
+        s.transl[:2] += _horizontal_shift((verts + s.transl)[:: max(1, len(verts) // PLACEMENT_POINTS[0])], sub, tree)
+        _choose_arm_angles(m, s, sub, tree)
     return s
 
 
 ARM_DOWN_DEG = (30.0, 45.0, 60.0, 70.0)  # initial angles of the upper arms below horizontal that are tried
+PLACEMENT_POINTS = (400, 600)  # model vertices and scan points that score a placement
 
 
-def _capped_chamfer(verts: np.ndarray, scan: np.ndarray, scan_tree: KDTree, cap: float = 0.08) -> float:
+def _posed_subset(m: FitModel, s: _State, index: np.ndarray) -> np.ndarray:
+    """Posed positions of the model vertices `index` (no normals: a cheap `_evaluate` for scoring)."""
+    x0 = m.space.mean[index] + m.basis[index] @ s.betas
+    glob_r, glob_t = _chain(m, s.rot, m.joint_mean + m.joint_basis @ s.betas, s.transl)
+    return np.einsum("vg,gvi->vi", m.weights[index], x0 @ glob_r.transpose(0, 2, 1) + glob_t[:, None])
+
+
+def _capped_chamfer(verts: np.ndarray, scan: np.ndarray, scan_tree: KDTree, cap: float = 0.08) -> np.ndarray:
     """Two-sided mean of squared nearest-neighbour distances, each capped at `cap` (a placement score that a
-    far part or a few outliers cannot dominate); `verts` is a subset of the model's vertices."""
-    d_m, _ = scan_tree.query(verts, k=1)
-    d_s, _ = KDTree(verts).query(scan, k=1)
-    return float(np.mean(np.minimum(d_m, cap) ** 2) + np.mean(np.minimum(d_s, cap) ** 2))
+    far part or a few outliers cannot dominate), for each of B placements of the model: verts (B, n, 3)
+    (a subset of the model's vertices). Returns (B,)."""
+    n_b, n_v = verts.shape[:2]
+    d_m, _ = scan_tree.query(verts.reshape(-1, 3), k=1)
+    d_s = np.stack([KDTree(v).query(scan, k=1)[0] for v in verts])
+    return np.mean(np.minimum(d_m, cap).reshape(n_b, n_v) ** 2, axis=1) + np.mean(np.minimum(d_s, cap) ** 2, axis=1)
 
 
-def _choose_arm_angles(m: FitModel, s: _State, scan: np.ndarray) -> None:
+def _choose_arm_angles(m: FitModel, s: _State, scan: np.ndarray, scan_tree: KDTree) -> None:
     """Start each upper arm at the angle of ARM_DOWN_DEG whose posed model overlays the scan best.
 
     Scan poses hold the arms 30-70 degrees below horizontal; from the A-pose's 45 degrees, an arm held 60+
     degrees down starts 15-20 cm off its scan points, and the iterations pull the hand onto the hips or the
     torso (the pose prior, centred on the A-pose, pulls the same way). One side at a time, the other fixed."""
     names = list(FIT_BONES)
-    step = max(1, m.template.n_verts // 1500)
-    tree = KDTree(scan)
+    index = np.arange(0, m.template.n_verts, max(1, m.template.n_verts // PLACEMENT_POINTS[0]))
     for side, sign in (("L", 1.0), ("R", -1.0)):
         g = names.index(f"upperarm01.{side}")
-        options = []
-        for angle in ARM_DOWN_DEG:
-            s.rot[g] = Rotation.from_rotvec([0.0, sign * np.radians(angle), 0.0]).as_matrix()
-            options.append((_capped_chamfer(_evaluate(m, s).verts[::step], scan, tree), angle))
-        best = min(options)[1]
-        s.rot[g] = Rotation.from_rotvec([0.0, sign * np.radians(best), 0.0]).as_matrix()
+        rots = Rotation.from_rotvec([[0.0, sign * np.radians(a), 0.0] for a in ARM_DOWN_DEG]).as_matrix()
+        placed = []
+        for r in rots:
+            s.rot[g] = r
+            placed.append(_posed_subset(m, s, index))
+        s.rot[g] = rots[int(np.argmin(_capped_chamfer(np.stack(placed), scan, scan_tree)))]
 
 
-def _horizontal_shift(verts: np.ndarray, scan: np.ndarray, reach: float = 0.24, step: float = 0.08,
-                      cap: float = 0.08) -> np.ndarray:
-    """(2,) horizontal shift of the model `verts` that best overlays `scan`: a grid search (+-reach, then a
-    finer grid around the best) of a two-sided Chamfer with squared distances capped at `cap`.
+def _horizontal_shift(verts: np.ndarray, scan: np.ndarray, scan_tree: KDTree, reach: float = 0.2,
+                      step: float = 0.1, cap: float = 0.08) -> np.ndarray:
+    """(2,) horizontal shift of the model `verts` (a subset) that best overlays `scan`: a grid search
+    (+-reach, then a finer grid around the best) of `_capped_chamfer`.
 
     The bounding-box placement can be 10-25 cm off in depth (a belly, arms across the world axes) and from
     there the Gauss-Newton steps, whose correspondences are wrong, do not find the way: the betas absorb
-    the offset instead (a flattened torso). Costs ~25 ms: fixed KD-trees, the shift moves the queries."""
-    model = verts[:: max(1, len(verts) // 1500)]
-    model_tree, scan_tree = KDTree(model), KDTree(scan)
-
-    def cost(shift):  # _capped_chamfer with fixed trees: the shift moves the queries
-        d_m, _ = scan_tree.query(model + shift, k=1)
-        d_s, _ = model_tree.query(scan - shift, k=1)
-        return np.mean(np.minimum(d_m, cap) ** 2) + np.mean(np.minimum(d_s, cap) ** 2)
-
+    the offset instead (a flattened torso)."""
+    model_tree = KDTree(verts)
     best = np.zeros(3)
-    for h, n in ((step, int(round(reach / step))), (step / 4, 2)):
-        grid = [best + [dx * h, dy * h, 0.0] for dx in range(-n, n + 1) for dy in range(-n, n + 1)]
-        best = min(grid, key=cost)
+    for h, n in ((step, int(round(reach / step))), (step / 4, 2)):  # 5 x 5 placements, twice
+        grid = np.array([best + [dx * h, dy * h, 0.0] for dx in range(-n, n + 1) for dy in range(-n, n + 1)])
+        d_m, _ = scan_tree.query((verts[None] + grid[:, None]).reshape(-1, 3), k=1)  # the shift moves the queries
+        d_s, _ = model_tree.query((scan[None] - grid[:, None]).reshape(-1, 3), k=1)
+        cost = (np.mean(np.minimum(d_m, cap).reshape(len(grid), -1) ** 2, axis=1)
+                + np.mean(np.minimum(d_s, cap).reshape(len(grid), -1) ** 2, axis=1))
+        best = grid[int(np.argmin(cost))]
     return best[:2]
 
 

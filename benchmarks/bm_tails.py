@@ -60,8 +60,8 @@ def height_of(canonical_verts: np.ndarray) -> float:
 
 
 def make_shapes(bodies, names, seed):
-    """BodyShapes of the named bodies: local changes as the collections draw them, phenotypes set, height
-    phenotype searched (bisection on a batch) so that the standing height is the target."""
+    """BodyShapes of the named bodies: local changes as the collections draw them, gender, weight and age set,
+    the height phenotype searched so that the standing height is the target."""
     from bliss_core.anny_body import BodyShapes
 
     base = bodies.sample_shapes(len(names), seed)
@@ -72,15 +72,7 @@ def make_shapes(bodies, names, seed):
         phen[i, labels.index("gender")] = gender
         phen[i, labels.index("weight")] = weight
         phen[i, labels.index("age")] = 0.8
-    lo, hi = np.zeros(len(names)), np.ones(len(names))
-    target = np.array([BODIES[n][2] for n in names])
-    for _ in range(14):
-        mid = (lo + hi) / 2
-        phen[:, labels.index("height")] = mid
-        h = np.array([height_of(v) for v in bodies.canonical(BodyShapes(phen, base.local_changes))["verts"]])
-        lo, hi = np.where(h < target, mid, lo), np.where(h < target, hi, mid)
-    phen[:, labels.index("height")] = (lo + hi) / 2
-    return BodyShapes(phen, base.local_changes)
+    return bodies.with_heights(BodyShapes(phen, base.local_changes), [BODIES[n][2] for n in names])
 
 
 def generate(template, names, layouts, seed, cache: Path):

@@ -132,6 +132,22 @@ class AnnyBodies:
                 lc[:, i] = 0.0
         return BodyShapes(phen, lc)
 
+    def with_heights(self, shapes: BodyShapes, heights, iterations: int = 14) -> BodyShapes:
+        """The same bodies with the height phenotype set (bisection in [0, 1], one batch per step) so that each
+        canonical body's standing height (vertical extent, metres) is `heights` (B,), as far as the phenotype
+        reaches. For the tails of a collection: very tall or short bodies of a given gender and weight."""
+        target = np.broadcast_to(np.asarray(heights, dtype=np.float64), (len(shapes),))
+        column = self.phenotype_labels.index("height")
+        phen = shapes.phenotypes.copy()
+        lo, hi = np.zeros(len(shapes)), np.ones(len(shapes))
+        for _ in range(iterations):
+            phen[:, column] = (lo + hi) / 2
+            verts = self.canonical(BodyShapes(phen, shapes.local_changes))["verts"]
+            short = np.ptp(verts[..., 2], axis=1) < target
+            lo, hi = np.where(short, phen[:, column], lo), np.where(short, hi, phen[:, column])
+        phen[:, column] = (lo + hi) / 2
+        return BodyShapes(phen, shapes.local_changes)
+
     # ---- poses --------------------------------------------------------------------------------------
 
     def _inputs(self, shapes: BodyShapes):

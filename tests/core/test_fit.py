@@ -127,3 +127,70 @@ def test_bad_inputs_are_clear_errors(template, space, model):
         FitModel(template, small)
     with pytest.raises(Exception, match="coarse_points"):
         FitConfig(coarse_points=0)
+
+
+# A layout no preset uses: three towers of six heads at other azimuths, noisier sensors.
+THREE_TOWERS = ScannerConfig(target_points=50_000, tower_azimuths_deg=(90.0, 210.0, 330.0), heads_per_tower=6,
+                             noise_mm=(4.0, 8.0))
+
+
+def limb_vertices(template):
+    """(arms, legs) vertex masks: the heaviest bone of the vertex lies below an upper arm / upper leg."""
+    names = list(template.bone_names)
+    part = []
+    for j in range(len(names)):
+        a, tag = j, "other"
+        while a > 0:
+            tag = "arm" if names[a].startswith("upperarm01") else "leg" if names[a].startswith("upperleg01") else tag
+            a = int(template.parents[a])
+        part.append(tag)
+    part = np.array(part)[np.asarray(template.weights).argmax(1)]
+    return part == "arm", part == "leg"
+
+
+@pytest.fixture(scope="module")
+def tall_and_short(template, anny_bodies):
+    """A thin 2.05 m man and a heavy 1.45 m woman (Anny, local changes as the collections draw them) in
+    perturbed A-poses at random yaws, scanned by THREE_TOWERS: [(points, posed truth, height, yaw_deg)]."""
+    from bliss_core.anny_body import BodyShapes
+    from bliss_core.synth import _global_transforms, place_on_floor
+    from bliss_core.template_build import body_component
+
+    base = anny_bodies.sample_shapes(2, seed=11)
+    phen = base.phenotypes.copy()
+    labels = anny_bodies.phenotype_labels
+    phen[:, labels.index("gender")] = [0.0, 1.0]
+    phen[:, labels.index("weight")] = [0.2, 0.9]
+    phen[:, labels.index("age")] = 0.8
+    shapes = anny_bodies.with_heights(BodyShapes(phen, base.local_changes), [2.05, 1.45])
+    canon = anny_bodies.canonical(shapes)
+    faces = body_component(anny_bodies.canonical(anny_bodies.mean_adult())["verts"][0], anny_bodies.faces)
+    out = []
+    for k in range(2):
+        rng = np.random.default_rng([11, k])
+        pose = sample_pose(list(template.bone_names), rng)
+        transforms = _global_transforms(pose, canon["joints"][k], template.parents)
+        posed = anny_bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
+        posed = posed + place_on_floor(posed, rng, 0.05)
+        scan = scan_mesh(posed, faces, THREE_TOWERS, rng)
+        out.append((scan.points, template.from_anny @ posed, float(np.ptp(canon["verts"][k][:, 2])),
+                    float(np.degrees(pose[2]))))
+    return out
+
+
+@pytest.mark.parametrize("which", [0, 1], ids=["2.05m", "1.45m"])
+def test_tall_and_short_bodies_from_another_layout_are_fitted(template, model, tall_and_short, which):
+    """The tails: the fit used to start from the mean body and stay near the mean height (a 2.05 m body fitted
+    ~1.75 m tall, arms collapsed onto the torso, 40-60 mm fit Chamfer)."""
+    points, truth, height, yaw = tall_and_short[which]
+    result = project_scan(model, points)
+    error = np.linalg.norm(result.posed - truth, axis=1) * 100  # cm
+    arms, legs = limb_vertices(template)
+    fitted_height = float(np.ptp(result.x0[:, 2]))
+    print(f"{height:.3f} m body at yaw {yaw:.0f}: fitted {fitted_height:.3f} m, fit Chamfer "
+          f"{result.fit_chamfer_mm:.1f} mm, posed v2v {error.mean():.2f} cm (arms {error[arms].mean():.2f}, "
+          f"legs {error[legs].mean():.2f}), {result.seconds:.2f} s")
+    assert abs(height - (2.05, 1.45)[which]) < 0.005  # the bodies are what they claim
+    assert result.converged and result.fit_chamfer_mm < 15.0
+    assert abs(fitted_height - height) < 0.03
+    assert error.mean() < 3.0 and error[arms].mean() < 5.0 and error[legs].mean() < 5.0

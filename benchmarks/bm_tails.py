@@ -8,9 +8,10 @@ Bodies: Anny adults with chosen gender, weight and standing height (the height p
 the height), local changes and pose drawn as the synthetic collections draw them; each body is scanned by each
 layout at a yaw drawn uniformly (seeded), the scan put into the pipeline frame as the ingest does (floor at
 the 0.1 percentile of z), and projected. Per scan: height, layout, yaw, fit Chamfer, the fit's converged flag,
-seconds, posed v2v against the truth in the pipeline frame (all vertices, arms, legs), and FAIL when the fit
-Chamfer exceeds the fit's ceiling or an arm or leg is captured by the wrong part (that part's posed v2v over
-ARM_LEG_FAIL_CM). Scans are cached in $BLISS_DATA_DIR/cache/bm_tails (the body generator is slow to load).
+seconds, posed v2v against the truth in the pipeline frame (all vertices, arms, legs), the worst limb's share
+of vertices nearest another part of the truth (capt%), and FAIL with its reasons: the fit Chamfer over the
+fit's ceiling ("chamfer"), a limb captured by another part (capt% over CAPTURE_FAIL: "captured"), or a limb's
+posed v2v over ARM_LEG_FAIL_CM ("limb-off", which also catches a limb in its place but far too short). Scans are cached in $BLISS_DATA_DIR/cache/bm_tails (the body generator is slow to load).
 """
 
 import argparse
@@ -28,7 +29,8 @@ import numpy as np  # noqa: E402
 from benchmarks.common import PROJECT, machine  # noqa: E402
 
 DATA = Path(os.environ.get("BLISS_DATA_DIR", PROJECT / "data"))
-ARM_LEG_FAIL_CM = 6.0  # a limb whose posed v2v exceeds this sits on the wrong body part
+ARM_LEG_FAIL_CM = 6.0  # a limb whose posed v2v exceeds this is off (wrong part, or far too short or long)
+CAPTURE_FAIL = 0.25  # a limb with more of its vertices nearest another part of the truth is captured by it
 
 # name: (gender 0 male / 1 female, weight phenotype, standing height m)
 BODIES = {
@@ -120,6 +122,16 @@ def generate(template, names, layouts, seed, cache: Path):
     return out
 
 
+def captured(fit_posed, truth_posed, mask, parts) -> float:
+    """Fraction of the fit's vertices in `mask` (a limb) whose nearest truth vertex belongs to another part
+    (`parts`: a label per vertex): an arm collapsed onto the torso, a leg on the other leg, a body turned
+    round. A limb in its place but too short or long keeps this small (its far end is still nearest itself)."""
+    from pykdtree.kdtree import KDTree
+
+    _, nn = KDTree(np.asarray(truth_posed, dtype=np.float64)).query(np.asarray(fit_posed[mask], dtype=np.float64), k=1)
+    return float(np.mean(parts[nn] != parts[mask][0]))
+
+
 def limb_masks(template):
     """(arms, legs) boolean vertex masks: vertices whose heaviest bone lies below an upper arm / upper leg."""
     names, parents = list(template.bone_names), template.parents
@@ -134,7 +146,7 @@ def limb_masks(template):
             a = int(parents[a]) if a > 0 else -1
         part.append(tag)
     part = np.array(part)[np.asarray(template.weights).argmax(1)]
-    return part == "arm", part == "leg"
+    return part == "arm", part == "leg", part
 
 
 def main() -> None:
@@ -174,9 +186,10 @@ def main() -> None:
         return demo(ws, scans, model, cfg)
     names, layouts = args.bodies.split(","), args.layouts.split(",")
     data = generate(template, names, layouts, args.seed, DATA / "cache" / "bm_tails")
-    arms, legs = limb_masks(template)
+    arms, legs, parts = limb_masks(template)
+    parts = np.where(np.asarray(template.verts)[:, 0] > 0, np.char.add(parts, ".L"), np.char.add(parts, ".R"))
     print(f"{'body':10s} {'layout':9s} {'height':>6s} {'yaw':>5s} {'chamf_mm':>8s} {'conv':>4s} {'sec':>5s} "
-          f"{'posed_cm':>8s} {'arms_cm':>7s} {'legs_cm':>7s} {'fit_h':>6s}  verdict")
+          f"{'posed_cm':>8s} {'arms_cm':>7s} {'legs_cm':>7s} {'capt%':>5s} {'fit_h':>6s}  verdict")
     rows = []
     for n in names:
         for lay in layouts:
@@ -184,14 +197,19 @@ def main() -> None:
             t0 = time.perf_counter()
             r = project_scan(model, d["points"])
             err = per_vertex_error_cm(r.posed, d["posed"])
-            fail = (r.fit_chamfer_mm > cfg.max_fit_chamfer_mm or err[arms].mean() > ARM_LEG_FAIL_CM
-                    or err[legs].mean() > ARM_LEG_FAIL_CM)
+            capture = max(captured(r.posed, d["posed"], parts == f"{limb}.{side}", parts)
+                          for limb in ("arm", "leg") for side in "LR")
+            reasons = [why for why, bad in (("chamfer", r.fit_chamfer_mm > cfg.max_fit_chamfer_mm),
+                                            ("captured", capture > CAPTURE_FAIL),
+                                            ("limb-off", max(err[arms].mean(), err[legs].mean()) > ARM_LEG_FAIL_CM))
+                       if bad]
+            fail = bool(reasons)
             rows.append(dict(chamfer=r.fit_chamfer_mm, seconds=time.perf_counter() - t0, posed=err.mean(),
                              fail=fail, converged=r.converged))
             print(f"{n:10s} {lay:9s} {float(d['height']):6.3f} {float(d['yaw_deg']):5.0f} {r.fit_chamfer_mm:8.2f} "
                   f"{'yes' if r.converged else 'no':>4s} {rows[-1]['seconds']:5.2f} {err.mean():8.2f} "
-                  f"{err[arms].mean():7.2f} {err[legs].mean():7.2f} {height_of(r.x0):6.3f}  "
-                  f"{'FAIL' if fail else 'ok'}", flush=True)
+                  f"{err[arms].mean():7.2f} {err[legs].mean():7.2f} {100 * capture:5.1f} {height_of(r.x0):6.3f}  "
+                  f"{'FAIL ' + ','.join(reasons) if fail else 'ok'}", flush=True)
     v = {k: np.array([r[k] for r in rows]) for k in rows[0]}
     print(f"# {len(rows)} scans: failures {int(v['fail'].sum())}, flagged not converged {int((~v['converged']).sum())}; "
           f"median / max fit Chamfer {np.median(v['chamfer']):.2f} / {v['chamfer'].max():.2f} mm; median / max posed "

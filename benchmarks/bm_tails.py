@@ -11,7 +11,8 @@ the 0.1 percentile of z), and projected. Per scan: height, layout, yaw, fit Cham
 seconds, posed v2v against the truth in the pipeline frame (all vertices, arms, legs), the worst limb's share
 of vertices nearest another part of the truth (capt%), and FAIL with its reasons: the fit Chamfer over the
 fit's ceiling ("chamfer"), a limb captured by another part (capt% over CAPTURE_FAIL: "captured"), or a limb's
-posed v2v over ARM_LEG_FAIL_CM ("limb-off", which also catches a limb in its place but far too short). Scans are cached in $BLISS_DATA_DIR/cache/bm_tails (the body generator is slow to load).
+posed v2v over ARM_LEG_FAIL_CM ("limb-off", which also catches a limb in its place but far too short).
+Scans are cached in $BLISS_DATA_DIR/cache/bm_tails (the body generator is slow to load).
 """
 
 import argparse
@@ -211,12 +212,14 @@ def main() -> None:
                   f"{err[arms].mean():7.2f} {err[legs].mean():7.2f} {100 * capture:5.1f} {height_of(r.x0):6.3f}  "
                   f"{'FAIL ' + ','.join(reasons) if fail else 'ok'}", flush=True)
     v = {k: np.array([r[k] for r in rows]) for k in rows[0]}
-    print(f"# {len(rows)} scans: failures {int(v['fail'].sum())}, flagged not converged {int((~v['converged']).sum())}; "
+    print(f"# {len(rows)} scans: failures {int(v['fail'].sum())}, "
+          f"flagged not converged {int((~v['converged']).sum())}; "
           f"median / max fit Chamfer {np.median(v['chamfer']):.2f} / {v['chamfer'].max():.2f} mm; median / max posed "
           f"v2v {np.median(v['posed']):.2f} / {v['posed'].max():.2f} cm; median seconds {np.median(v['seconds']):.2f}")
 
 
 def demo(ws, scans, model, cfg) -> None:
+    from bliss_core.fit import project_scan
     from bliss_core.metrics import v2v_cm
     from bliss_core.synth import load_truth
     from bliss_core.workspace import load_scan
@@ -226,7 +229,7 @@ def demo(ws, scans, model, cfg) -> None:
         if split == "registered_pca":
             continue
         scan, gt = load_scan(ws, sid), load_truth(ws.truth_dir / f"{sid}.npz")
-        r = project_scan_timed(model, scan.points)
+        r = project_scan(model, scan.points)
         rows.append(dict(sid=sid, split=split, height=height_of(gt["canonical_verts"]), chamfer=r.fit_chamfer_mm,
                          converged=r.converged, seconds=r.seconds,
                          posed=v2v_cm(r.posed, scan.into_pipeline(gt["posed_verts"]))))
@@ -242,12 +245,6 @@ def demo(ws, scans, model, cfg) -> None:
           f"{v['chamfer'].max():.2f} mm; bodies >= 1.9 m: {int(tall.sum())}, their median fit Chamfer "
           f"{np.median(v['chamfer'][tall]):.2f} mm; posed v2v median / max {np.median(v['posed']):.2f} / "
           f"{v['posed'].max():.2f} cm; median seconds {np.median(v['seconds']):.2f}")
-
-
-def project_scan_timed(model, points):
-    from bliss_core.fit import project_scan
-
-    return project_scan(model, points)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,13 @@ applied to its whole subtree: d v / d delta_b = -[u_b]_x with u_b = sum_{g in su
 
 The facing direction is unknown: the scan's horizontal principal axis gives the left-right axis up to a
 half turn; both candidates are tried briefly and the better one is continued.
+
+The start of each candidate is searched, not the mean body in the A-pose (which failed on the tails: a 2.05 m
+body fitted ~1.75 m tall with its arms on the torso): the betas of smallest norm whose A-posed body has the
+scan's height (`_height_betas`), a horizontal placement by a grid search of a capped two-sided Chamfer
+(`_horizontal_shift`), and each upper arm's angle below horizontal from ARM_DOWN_DEG (`_choose_arm_angles`).
+The first (rigid) iterations then move the body as a whole only, and beta steps are capped, so that an early
+misalignment is not absorbed by the shape. `benchmarks/bm_tails.py` is the probe of these failures.
 """
 
 from __future__ import annotations
@@ -56,7 +63,7 @@ class FitConfig:
     trunk_prior_deg: float = 5.0  # spread for spine, neck, head and clavicles, which vary little
     pose_prior_weight: float = 0.5
     fine_prior_scale: float = 0.1  # priors are scaled by this in the fine stage (they guide, then let go)
-    rigid_iterations: int = 2  # first iterations move only the body as a whole (translation, root, betas)
+    rigid_iterations: int = 2  # first iterations move only the body as a whole (translation, root rotation)
     max_rotation_step: float = 0.25  # radians: a larger step is scaled down (a trust region on rotations)
     max_shape_step: float = 1.0  # whitened units: a longer step of the betas is scaled down (a trust region)
     upright_prior_weight: float = 1.0
@@ -520,7 +527,7 @@ def facing_candidates(scan: np.ndarray) -> list[float]:
 
 
 def _free_parameters(m: FitModel, rigid: bool) -> np.ndarray:
-    """Indices of the parameters optimized: all, or only translation, root rotation and betas."""
+    """Indices of the parameters optimized: all, or only the translation and the root rotation (rigid)."""
     n_groups, k = len(m.bones), m.space.n_components
     n_params = 3 + 3 * n_groups + k
     if not rigid:

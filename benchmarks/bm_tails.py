@@ -95,7 +95,7 @@ def generate(template, names, layouts, seed, cache: Path):
         return out
     from bliss_core.anny_body import AnnyBodies
     from bliss_core.scanner import ScannerConfig, scan_mesh
-    from bliss_core.synth import PoseSampling, _global_transforms, place_on_floor, sample_pose
+    from bliss_core.synth import PoseSampling, global_transforms, place_on_floor, sample_pose
     from bliss_core.template_build import body_component
 
     bodies = AnnyBodies()
@@ -108,7 +108,7 @@ def generate(template, names, layouts, seed, cache: Path):
         k = need.index(n)
         rng = np.random.default_rng([seed, list(BODIES).index(n), list(LAYOUTS).index(lay)])
         pose = sample_pose(list(template.bone_names), rng)
-        transforms = _global_transforms(pose, canon["joints"][k], template.parents)
+        transforms = global_transforms(pose, canon["joints"][k], template.parents)
         posed = bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
         shift = place_on_floor(posed, rng, PoseSampling().placement_sd_m)
         posed = posed + shift

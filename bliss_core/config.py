@@ -153,9 +153,12 @@ class BlissConfig:
     @classmethod
     def recorded(cls, data: Mapping[str, Any]) -> "BlissConfig":
         """The config a round recorded (round.json): one written before the final fit existed (no `final_fit`
-        entry) ran without it."""
+        entry) ran without it, and before g capped its shape steps (no `fit.max_shape_step`) without a cap."""
         data = dict(data)
         data.setdefault("final_fit", {"enabled": False})
+        if isinstance(data.get("fit"), Mapping):
+            data["fit"] = dict(data["fit"])
+            data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
         return cls.from_dict(data)
 
     @classmethod
@@ -186,6 +189,8 @@ class BlissConfig:
         data["njf"].pop("device", None)
         if not data["final_fit"]["enabled"]:
             del data["final_fit"]  # as versions before the final fit hashed it
+        if data["fit"]["max_shape_step"] is None:
+            del data["fit"]["max_shape_step"]  # likewise before the cap on g's shape steps
         data["use_njf"] = data["deformer"] != "none"
         if data["deformer"] in ("none", "njf"):
             del data["deformer"]

@@ -65,7 +65,8 @@ class FitConfig:
     fine_prior_scale: float = 0.1  # priors are scaled by this in the fine stage (they guide, then let go)
     rigid_iterations: int = 2  # first iterations move only the body as a whole (translation, root rotation)
     max_rotation_step: float = 0.25  # radians: a larger step is scaled down (a trust region on rotations)
-    max_shape_step: float = 1.0  # whitened units: a longer step of the betas is scaled down (a trust region)
+    max_shape_step: float | None = 1.0  # whitened units: a longer step of the betas is scaled down (a trust
+    # region); None: no cap (as rounds recorded before it ran)
     upright_prior_weight: float = 1.0
     shape_prior_weight: float = 0.02  # on whitened betas (units of each component's std)
     damping: float = 1e-3  # initial Levenberg-Marquardt damping, relative to the diagonal
@@ -80,6 +81,8 @@ class FitConfig:
         for name in ("robust_scale", "residual_scale", "pose_prior_deg", "max_fit_chamfer_mm"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"fit config: {name} must be > 0, got {getattr(self, name)}")
+        if self.max_shape_step is not None and not self.max_shape_step > 0:
+            raise ConfigError(f"fit config: max_shape_step must be > 0 or null (no cap), got {self.max_shape_step}")
         if not (self.trust_radius[0] >= self.trust_radius[1] > 0):
             raise ConfigError(f"fit config: trust_radius must be (start >= end > 0), got {self.trust_radius}")
 
@@ -562,7 +565,7 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
             if biggest > cfg.max_rotation_step:
                 step *= cfg.max_rotation_step / biggest
             shape_step = np.linalg.norm(step[3 + n_rot:])
-            if shape_step > cfg.max_shape_step:
+            if cfg.max_shape_step is not None and shape_step > cfg.max_shape_step:
                 step *= cfg.max_shape_step / shape_step
             trial = _apply_step(m, s, posed, step)
             trial_posed = _evaluate(m, trial)

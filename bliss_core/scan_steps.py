@@ -84,8 +84,9 @@ def prepare_pair(ws, number: int, scan_id: str, *, models: ModelCache | None = N
 
 
 def register_scan(ws, number: int, scan_id: str, *, models: ModelCache | None = None, log=None) -> dict:
-    """Register an unregistered scan with the round's model: g (pose + shape), f (X' from X0), X' posed.
-    Saves X', X0, the posed X', pose and betas as rounds/<n>/candidates/<scan_id>.npz."""
+    """Register an unregistered scan with the round's model: g (pose + shape), f (X' from X0), the final fit
+    (X), X posed. Saves X (`verts`), X0, the deformer's X' (`deformed`), the posed X, pose and betas as
+    rounds/<n>/candidates/<scan_id>.npz."""
     t0 = time.perf_counter()
     models = models or ModelCache()
     version = stored_model(ws, number)["model_version"]
@@ -109,6 +110,7 @@ def register_scan(ws, number: int, scan_id: str, *, models: ModelCache | None = 
     meta = dict(scan_id=scan_id, scan_sha256=sha, model_version=version, config_digest=cfg.digest(),
                 fit_chamfer_mm=reg.fit_chamfer_mm, converged=reg.converged, message=reg.message, seconds=seconds)
     save_npz(path, meta, verts=reg.verts.astype(np.float32), x0=reg.x0.astype(np.float32),
+             deformed=reg.deformed.astype(np.float32),
              posed=reg.posed.astype(np.float32), pose=reg.pose, betas=reg.betas)
     return dict(scan_id=scan_id, status="ok", path=str(path), model_version=version, reused=False,
                 fit_chamfer_mm=reg.fit_chamfer_mm, converged=reg.converged, seconds=seconds)

@@ -49,15 +49,17 @@ class TestBlissConfig:
 
     def test_digest_of_the_default_settings_is_stable(self):
         """Digests key every stored result. A round recorded before the final fit existed (no `final_fit` in
-        its round.json) ran without it and keeps the digest it had; the default settings now include it."""
+        its round.json) ran without it, and without the cap on g's shape steps: it keeps the digest it had; the
+        default settings now include both."""
         old = {k: v for k, v in BlissConfig().to_dict().items() if k != "final_fit"}
+        old["fit"] = {k: v for k, v in old["fit"].items() if k != "max_shape_step"}
         assert BlissConfig.recorded(old).digest() == "f688f7f2c375a4a0"
         assert BlissConfig.recorded(dict(old, deformer="none")).digest() == "a16ceb4d8c4ab4af"
         assert BlissConfig.recorded(dict(old, deformer="edge")).digest() == "46aed390207a5e34"
         assert BlissConfig.recorded(dict(old, k=8, deformer="none")).digest() == "350b254bf6143614"
         assert not BlissConfig.recorded(old).final_fit.enabled
-        assert BlissConfig().digest() == "b9e8f34a9bc2d1a9"
-        assert BlissConfig(deformer="none").digest() == "c5312d440b830083"
+        assert BlissConfig().digest() == "2c77a5227c1269ef"
+        assert BlissConfig(deformer="none").digest() == "7a96f2ddf2685b43"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

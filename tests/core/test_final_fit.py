@@ -77,12 +77,13 @@ def test_keeps_a_registration_that_overlays_its_scan(template, space, model):
     posed, pose = posed_body(template, shape, 5)
     result = final_fit(model, shape, pose, scan_of(template, posed, 5))
     # a shift of the canonical body is cancelled by the root translation (a gauge the scan cannot fix): centred.
-    # The bound is the pose optimizer's own: g's pose steps alone, from the true shape and pose, end 0.3 cm off
-    # (nearest-neighbour correspondences on a noisy, partial scan); measured 0.27 cm centred, 0.31 cm posed.
+    # From the exact start the fit drifts by what it fits of the noise and of nearest-neighbour matching on a
+    # partial scan: the pose steps alone 0.15 cm centred, with the offsets 0.42 cm (0.25 cm with a 30x stronger
+    # offset-size term, which costs 0.25 cm median on real starts: bm_decompose). The bound guards against more.
     drift = v2v_centred_cm(result.verts, shape)
     print(f"canonical drift {drift:.3f} cm centred, posed {v2v_cm(result.posed, posed):.3f} cm")
-    assert drift < 0.35
-    assert v2v_cm(result.posed, posed) < 0.35
+    assert drift < 0.5
+    assert v2v_cm(result.posed, posed) < 0.45
 
 
 def test_leaves_an_unseen_region_near_where_it_was(template, space, model):

@@ -154,7 +154,7 @@ def tall_and_short(template, anny_bodies):
     """A thin 2.05 m man and a heavy 1.45 m woman (Anny, local changes as the collections draw them) in
     perturbed A-poses at random yaws, scanned by THREE_TOWERS: [(points, posed truth, height, yaw_deg)]."""
     from bliss_core.anny_body import BodyShapes
-    from bliss_core.synth import _global_transforms, place_on_floor
+    from bliss_core.synth import global_transforms, place_on_floor
     from bliss_core.template_build import body_component
 
     base = anny_bodies.sample_shapes(2, seed=11)
@@ -170,7 +170,7 @@ def tall_and_short(template, anny_bodies):
     for k in range(2):
         rng = np.random.default_rng([11, k])
         pose = sample_pose(list(template.bone_names), rng)
-        transforms = _global_transforms(pose, canon["joints"][k], template.parents)
+        transforms = global_transforms(pose, canon["joints"][k], template.parents)
         posed = anny_bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
         posed = posed + place_on_floor(posed, rng, 0.05)
         scan = scan_mesh(posed, faces, THREE_TOWERS, rng)

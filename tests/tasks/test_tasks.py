@@ -80,7 +80,8 @@ def test_register_scan_stores_the_candidate_and_reuses_it(pca_round):
     assert reg["status"] == "ok" and not reg["reused"]
     meta, arrays = load_candidate(reg["path"])
     assert arrays["verts"].shape == arrays["x0"].shape == (len(arrays["posed"]), 3)
-    np.testing.assert_array_equal(arrays["verts"], arrays["x0"])  # PCA only: X' = X0
+    np.testing.assert_array_equal(arrays["deformed"], arrays["x0"])  # PCA only: X' = X0
+    assert not np.array_equal(arrays["verts"], arrays["x0"])  # then the final fit refines it
     assert meta["model_version"] == pca_round["model"]["model_version"]
     again = register_scan.fn(str(ws), 1, reg["scan_id"])
     assert again["reused"] and again["path"] == reg["path"]

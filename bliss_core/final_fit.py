@@ -59,16 +59,12 @@ class FinalFitConfig:
     pose_iterations: int = 2
     """Levenberg-Marquardt iterations of each pose step."""
     offset_iterations: int = 4
-    """Offset solves of each offset step (correspondences recomputed before each)."""
+    """Correspondence searches of each offset step (each followed by `solves_per_match` solves)."""
     solves_per_match: int = 4
     """Offset solves per correspondence search (the solves are cheap, the nearest-neighbour searches are not)."""
     relaxation: float = 1.6
     """Step of each offset solve towards its solution, (0, 2): above 1 (over-relaxation) speeds up the slow
     build-up of smooth offsets (stretches) over the solves."""
-    sliding_memory: float = 1.0
-    """Share of a vertex's offset across its normal (sliding) that each offset solve keeps as its target, [0, 1]:
-    1 lets sliding build up over the solves as the smoothness drags vertices along with their neighbours (a
-    stretch), 0 anchors it at the start of the step (only the normal component is data-driven)."""
     fit_betas: bool = True
     """Let the space's shape coefficients move with the pose (else the pose steps fit only the pose)."""
     laplacian_weight: float = 300.0
@@ -90,8 +86,6 @@ class FinalFitConfig:
                                   f"{getattr(self, name)!r}")
         if not 0 < self.relaxation < 2:
             raise ConfigError(f"final fit config: relaxation must be in (0, 2), got {self.relaxation!r}")
-        if not 0 <= self.sliding_memory <= 1:
-            raise ConfigError(f"final fit config: sliding_memory must be in [0, 1], got {self.sliding_memory!r}")
         for name in ("laplacian_weight", "offset_weight", "radius"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"final fit config: {name} must be > 0, got {getattr(self, name)!r}")
@@ -173,10 +167,11 @@ def _offset_targets(posed: np.ndarray, normals: np.ndarray, blended: np.ndarray,
     nearest neighbours both ways with the scan; scan (P, 3): the scan points of the scan -> model terms.
     A canonical offset d moves its posed vertex along the normal by a . d, a = B_v^T n. Each model -> scan
     match (vertex within the trust radius) and each scan -> model match (robust weight) asks for the signed
-    move delta = -n . (p - s) onto the plane through the scan point s; a vertex's target keeps the part of its
-    offset along a, moved by the weighted mean of its deltas (scaled down when its only evidence is down-weighted
-    scan points), and drops the part across a: the data say nothing about sliding along the surface, so a
-    vertex slides only as far as the smoothness of the offsets makes it follow its neighbours.
+    move delta = -n . (p - s) onto the plane through the scan point s. A vertex's target is its offset moved
+    along a by the weighted mean of its deltas (scaled down when its only evidence is down-weighted scan
+    points); across a (sliding along the surface) the data say nothing, so the target keeps what the earlier
+    solves built up there: smooth offsets drag a vertex along with its neighbours (a stretch builds up over
+    the solves). Anchoring that part at the start of each step instead cost 0.25 cm median (bm_decompose).
     """
     n_verts = len(posed)
     near = np.flatnonzero(match.model_dist < cfg.radius)
@@ -190,10 +185,8 @@ def _offset_targets(posed: np.ndarray, normals: np.ndarray, blended: np.ndarray,
     mean_delta = np.bincount(vert, w * delta, n_verts) / weight.clip(1e-300)
     confidence = np.minimum(1.0, weight * max(len(near), 1))  # 1: at least one full-weight match
     a = np.einsum("vji,vj->vi", blended, normals)  # (V, 3) B_v^T n_v
-    a2 = np.einsum("vi,vi->v", a, a)
-    along = np.einsum("vi,vi->v", a, offsets)  # a . D
-    across = offsets - a * (along / a2)[:, None]
-    return a * ((along + confidence * mean_delta) / a2)[:, None] + cfg.sliding_memory * across
+    # Delta = D + a t with a . (Delta - D) = confidence * mean delta
+    return offsets + a * (confidence * mean_delta / np.einsum("vi,vi->v", a, a))[:, None]
 
 
 def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig | None = None,
@@ -233,7 +226,7 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
         for _ in range(cfg.offset_iterations):
             verts_posed = np.einsum("vij,vj->vi", blended, shaped + offsets) + fixed
             normals = fit.vertex_normals(verts_posed, model.faces, model.vertex_faces)
-            match = fit._match(fit._Posed(verts_posed, None, None, None, None, None, normals), stage)
+            match = fit._match(verts_posed, stage)
             for solve in range(cfg.solves_per_match):
                 if solve:  # the same correspondences, the vertices where the last solve put them
                     verts_posed = np.einsum("vij,vj->vi", blended, shaped + offsets) + fixed

@@ -342,9 +342,10 @@ class _Stage:
         return cls(points, target, tree if tree is not None else KDTree(target))
 
 
-def _match(posed: _Posed, stage: _Stage) -> _Match:
-    d, nn = stage.tree.query(posed.verts, k=1)
-    d_s, nn_s = KDTree(posed.verts).query(stage.points, k=1)
+def _match(verts: np.ndarray, stage: _Stage) -> _Match:
+    """Nearest neighbours both ways between posed model vertices (V, 3) and a stage's scan points."""
+    d, nn = stage.tree.query(verts, k=1)
+    d_s, nn_s = KDTree(verts).query(stage.points, k=1)
     return _Match(d, stage.target[nn], d_s, nn_s)
 
 
@@ -549,7 +550,7 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
     converged = False
     n_rot = 3 * len(m.bones)
     posed = _evaluate(m, s)
-    match = _match(posed, stage)
+    match = _match(posed.verts, stage)
     scan = stage.points
     energy = np.inf
     for i, radius in enumerate(radii):
@@ -569,7 +570,7 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
                 step *= cfg.max_shape_step / shape_step
             trial = _apply_step(m, s, posed, step)
             trial_posed = _evaluate(m, trial)
-            trial_match = _match(trial_posed, stage)
+            trial_match = _match(trial_posed.verts, stage)
             trial_energy = _linearize(m, trial, trial_posed, trial_match, scan, radius, cfg,
                                       need_jacobian=False).energy
             if trial_energy <= lin.energy:

@@ -6,7 +6,8 @@ at z = 0), plus the 4 x 4 matrix that maps file coordinates into that frame, so 
 mapped back into the scan's own frame (`Scan.from_pipeline`).
 
 Every rejection raises one `ScanError` whose `reason` is one of REASONS:
-  unreadable        corrupt file, unknown format or unsupported extension
+  unreadable        corrupt or truncated file (fewer points than its header or count line declares),
+                    a file the process may not read, unknown format or unsupported extension
   empty             no points
   non_finite        NaN or infinite coordinates
   too_few_points    fewer than `min_points` points
@@ -22,6 +23,7 @@ only scaled and rotated, not re-centred.
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -147,12 +149,58 @@ def read_points(path) -> np.ndarray:
             points = _read_text_points(path)
         else:
             points = _read_npz_points(path)
+        declared = declared_count(path, ext)
     except MemoryError:
         raise
+    except PermissionError as exc:
+        raise _error(path, "unreadable", f"this process may not read it ({exc.strerror})",
+                     "give the pipeline's user read permission (chmod/chown) and ingest it again") from None
     except Exception as exc:  # readers raise anything on corrupt input
         raise _error(path, "unreadable", f"cannot read it as {ext[1:].upper()} ({type(exc).__name__}: {exc})",
                      "the file is corrupt, truncated or not in that format; re-export it") from None
-    return np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if declared is not None and declared[0] > declared[1]:
+        raise _error(path, "unreadable", f"the file is truncated: it declares {declared[0]} {declared[2]} but "
+                     f"holds only {declared[1]}",
+                     "the upload or export was cut short; copy or export the scan again")
+    return points
+
+
+def declared_count(path: Path, ext: str) -> tuple[int, int, str] | None:
+    """(declared, present, what) for a text file that declares how many records it holds (ASCII PLY: the
+    sum of its elements' counts against its data lines; OFF: vertices + faces; PTS: the count line), or
+    None when the file declares nothing (binary PLY is checked by its reader, XYZ and OBJ declare no count).
+    Present counts non-blank data lines, so a file cut short has fewer than it declares."""
+    if ext == ".ply":
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+            end = head.find(b"end_header")
+            if not head.startswith(b"ply") or end < 0 or b"format ascii" not in head[:end]:
+                return None
+            declared = sum(int(m) for m in re.findall(rb"^element\s+\S+\s+(\d+)", head[:end], re.M))
+            f.seek(head.index(b"\n", end) + 1)
+            present = sum(1 for line in f if line.strip())
+        return declared, present, "records (vertices, faces...) in its header"
+    if ext == ".off":
+        with open(path, encoding="utf-8", errors="replace") as f:
+            lines = (s for s in (line.split("#", 1)[0].strip() for line in f) if s)
+            first = next(lines, "")
+            words = first[3:].split() if first.upper().startswith("OFF") else None
+            if words is None:
+                return None
+            if not words:
+                words = next(lines, "").split()
+            if len(words) < 2 or not all(w.isdigit() for w in words[:2]):
+                return None
+            return int(words[0]) + int(words[1]), sum(1 for _ in lines), "vertices and faces in its header"
+    if ext == ".pts":
+        with open(path, encoding="utf-8", errors="replace") as f:
+            lines = (s for s in (line.strip() for line in f) if s and not s.startswith("#"))
+            first = next(lines, "").split()
+            if len(first) != 1 or not first[0].isdigit():
+                return None
+            return int(first[0]), sum(1 for _ in lines), "points in its count line"
+    return None
 
 
 def _read_mesh_points(path: Path, ext: str) -> np.ndarray:

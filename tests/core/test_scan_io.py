@@ -219,6 +219,39 @@ def test_garbage_and_truncated_ply(tmp_path):
     assert "re-export" in str(err)
 
 
+def _ascii_ply(points, declared, faces=()):
+    head = (f"ply\nformat ascii 1.0\ncomment made by hand\nelement vertex {declared}\nproperty float x\n"
+            "property float y\nproperty float z\n")
+    if faces:
+        head += f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
+    lines = [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in points] + [f"3 {a} {b} {c}" for a, b, c in faces]
+    return head + "end_header\n" + "\n".join(lines) + "\n"
+
+
+def test_truncated_ascii_ply_is_unreadable(tmp_path):
+    points = body_points(6000)
+    whole = tmp_path / "whole.ply"
+    whole.write_text(_ascii_ply(points, len(points)))
+    assert read_scan(whole).n_points == len(points)  # a complete ASCII PLY is fine
+    cut = tmp_path / "cut.ply"  # the header promises 100,000 vertices, 5,000 are there
+    cut.write_text(_ascii_ply(points[:5000], 100_000))
+    err = assert_rejected(cut, "unreadable")
+    assert "truncated" in str(err) and "100000" in str(err) and "5000" in str(err)
+    faces = tmp_path / "faces-cut.ply"  # every vertex there, the faces cut short
+    faces.write_text(_ascii_ply(points, len(points), faces=[(0, 1, 2)] * 10).rsplit("3 0 1 2", 3)[0])
+    assert "truncated" in str(assert_rejected(faces, "unreadable"))
+
+
+def test_truncated_pts_and_off_are_unreadable(tmp_path):
+    points = body_points(6000)
+    pts = write_xyz(tmp_path / "cut.pts", points[:3000], header=len(points))
+    assert "truncated" in str(assert_rejected(pts, "unreadable"))
+    assert read_scan(write_xyz(tmp_path / "whole.pts", points, header=len(points))).n_points == len(points)
+    off = tmp_path / "cut.off"
+    off.write_text(f"OFF\n{len(points)} 0 0\n" + "\n".join(f"{x} {y} {z}" for x, y, z in points[:3000]) + "\n")
+    assert_rejected(off, "unreadable")
+
+
 def test_garbage_text_and_npz(tmp_path):
     xyz = tmp_path / "words.xyz"
     xyz.write_text("hello world again\nfoo bar baz\n")

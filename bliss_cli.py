@@ -92,7 +92,11 @@ def cmd_ingest(args) -> int:
     for r in records:
         reason = f"[{r['reason']}] " if r["reason"] else ""
         print(f"{r['status']:12s} {r['scan_id'] or '-':24s} {reason}{r['message']}")
-    return 0 if all(r["status"] != "quarantined" for r in records) else 3
+    # 3 when a file was quarantined or not taken in (unreadable, missing, a link out of its folder); a copy of a
+    # scan already there (skipped as a duplicate with --copy) is not a failure
+    failed = [r for r in records if r["status"] == "quarantined"
+              or (r["status"] == "skipped" and r["reason"] != "duplicate")]
+    return 3 if failed else 0
 
 
 def cmd_scans(args) -> int:
@@ -617,8 +621,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
+    """parse_args, except that the file lists of `ingest` and `register` may come after options
+    (`bliss ingest WS --copy FILE...`): argparse leaves such files unrecognized, they are appended here."""
+    args, extra = parser.parse_known_args(argv)
+    files = {"ingest": "files", "register": "scans"}.get(getattr(args, "command", None))
+    if extra and files and not any(e.startswith("-") for e in extra):
+        setattr(args, files, [*(getattr(args, files) or []), *extra])
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse_args(build_parser(), argv)
     from bliss_core.errors import BlissError
 
     try:

@@ -270,14 +270,15 @@ def _write_atomic(table: pa.Table, path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def atomic_open(path):
+def atomic_open(path, mode: int = 0o644):
     """Open a temporary file beside `path` for binary writing; on success fsync it and
-    `os.replace` it over `path`, on error remove it. Readers never see a partial file."""
+    `os.replace` it over `path` (with permission bits `mode`), on error remove it. Readers never see a
+    partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, 0o644)  # mkstemp makes 0600 files
+        os.fchmod(fd, mode)  # mkstemp makes 0600 files
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()

@@ -25,6 +25,7 @@ import json
 import os
 import re
 import shutil
+import stat
 import time
 import unicodedata
 from dataclasses import dataclass
@@ -284,7 +285,13 @@ def ingest_files(
             if skip:
                 records.append(_record("", "skipped", skip[0], f"{src}: {skip[1]}", "", src, ""))
                 continue
-            sha = sha256_file(src)
+            try:
+                sha = sha256_file(src)
+            except OSError as exc:  # e.g. permission denied: this file is skipped, the batch goes on
+                records.append(_record("", "skipped", "unreadable", f"{src}: cannot read it ({exc.strerror or exc}); "
+                                       "give the pipeline's user read permission and ingest it again "
+                                       "(it was left where it is)", "", src, ""))
+                continue
             row = dict(sha256=sha, n_points=0, units=units or "", up_axis=up_axis or "",
                        split=split, ingested_at=now, source_name=src.name, reason="")
             if sha in by_sha:
@@ -306,7 +313,13 @@ def ingest_files(
             scan_id = _unique_id(sanitize_name(src.stem), sha, taken)
             folder = ws.scans_dir if row["status"] == "ok" else ws.quarantine_dir
             dest = folder / f"{scan_id}{_safe_ext(src)}"
-            _transfer(src, dest, move)
+            try:
+                _transfer(src, dest, move)
+            except OSError as exc:  # the source vanished or cannot be moved/copied: skipped, the batch goes on
+                records.append(_record("", "skipped", "unreadable", f"{src}: cannot {'move' if move else 'copy'} it "
+                                       f"into {folder.name}/ ({exc.strerror or exc}); check its permissions and "
+                                       "ingest it again", "", src, sha))
+                continue
             if row["status"] != "ok":
                 _write_reason(dest, row["reason"], message, src, sha, now)
             row.update(scan_id=scan_id, path=dest.relative_to(ws.root).as_posix())
@@ -400,6 +413,11 @@ def _record(scan_id, status, reason, message, path, source, sha) -> dict:
 
 
 def _skip_reason(ws: Workspace, src: Path) -> tuple[str, str] | None:
+    if src.is_symlink():
+        target = src.resolve()
+        if not target.is_relative_to(src.parent.resolve()):
+            return "symlink", (f"a symbolic link to {target}, outside its folder {src.parent}; links are not "
+                               "followed out of the source folder: ingest the file itself from where it is")
     if not src.is_file():
         return "missing", "not found or not a regular file; check the path"
     resolved = src.resolve()
@@ -436,11 +454,14 @@ def _safe_ext(src: Path) -> str:
 
 
 def _transfer(src: Path, dest: Path, move: bool) -> None:
-    """Move (or copy) src to dest atomically; never overwrites."""
+    """Move (or copy) src to dest atomically; never overwrites. A copy keeps the source's permission bits
+    (without execute bits, within the process umask: never wider than the source). A symbolic link (one
+    `_skip_reason` let through: its target is in the same folder) is never moved itself: its target's bytes
+    are copied, and with move=True the link is then removed (the target stays)."""
     if dest.exists():
         raise WorkspaceError(f"refusing to overwrite {dest} with {src}; the workspace is inconsistent, check it")
     dest.parent.mkdir(parents=True, exist_ok=True)
-    if move:
+    if move and not src.is_symlink():
         try:
             os.replace(src, dest)
             tables.fsync_dir(dest.parent)
@@ -448,12 +469,22 @@ def _transfer(src: Path, dest: Path, move: bool) -> None:
         except OSError as exc:
             if exc.errno != errno.EXDEV:  # across filesystems: copy, then unlink the source
                 raise
-    with open(src, "rb") as fin, tables.atomic_open(dest) as fout:
-        shutil.copyfileobj(fin, fout, 1 << 20)
-    stat = src.stat()
-    os.utime(dest, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    with open(src, "rb") as fin:
+        st = os.fstat(fin.fileno())
+        with tables.atomic_open(dest, mode=stat.S_IMODE(st.st_mode) & 0o666 & ~_umask()) as fout:
+            shutil.copyfileobj(fin, fout, 1 << 20)
+    os.utime(dest, ns=(st.st_atime_ns, st.st_mtime_ns))
     if move:
         src.unlink()
+
+
+def _umask() -> int:
+    """The process umask, read without changing it (from /proc; 0o022 where that is not available)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    return 0o022
 
 
 def _write_reason(dest: Path, reason: str, message: str, src: Path, sha: str, now: datetime) -> None:

@@ -1,10 +1,15 @@
 """The `bliss` command as a user runs it (a real subprocess, real files)."""
 
+import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
+import pytest
 import trimesh
 
 from tests.conftest import PROJECT
@@ -82,3 +87,77 @@ def test_errors_are_reported_without_a_traceback(tmp_path):
     result = run("scans", tmp_path / "not-a-workspace", check=False)
     assert result.returncode == 2
     assert "bliss: error:" in result.stderr and "Traceback" not in result.stderr
+
+
+def _body_xyz(path, seed=0):
+    rng = np.random.default_rng(seed)
+    np.savetxt(path, rng.uniform(-1, 1, (5000, 3)) * [0.2, 0.12, 0.85] + [0, 0, 0.85])
+    return path
+
+
+def _unprivileged() -> list[str]:
+    """argv prefix running a command as a user who cannot read this process's 0600 files (root reads
+    everything: it drops to `nobody`)."""
+    if os.geteuid() != 0:
+        return []
+    if not shutil.which("setpriv"):
+        pytest.skip("running as root without setpriv: cannot make a file unreadable")
+    return ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
+
+
+@pytest.fixture
+def shared_dir():
+    """A world-writable folder outside pytest's private tmp tree (an unprivileged process can use it)."""
+    d = Path(tempfile.mkdtemp(prefix="bliss-perm-"))
+    d.chmod(0o777)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def test_an_unreadable_scan_is_skipped_and_the_batch_goes_on(shared_dir):
+    """Issue 16, item 2: a scan the process may not read is skipped with its reason; the rest is ingested."""
+    prefix = _unprivileged()
+    ws, src = shared_dir / "ws", shared_dir / "src"
+    src.mkdir()
+    src.chmod(0o777)
+    subprocess.run([*prefix, *BLISS, "init", str(ws)], check=True, capture_output=True)
+    first, second = _body_xyz(src / "first.xyz", 1), _body_xyz(src / "second.xyz", 2)
+    secret = _body_xyz(src / "secret.xyz", 3)
+    for p in (first, second):
+        p.chmod(0o666)
+    secret.chmod(0o600 if prefix else 0o000)
+    result = subprocess.run([*prefix, *BLISS, "ingest", str(ws), first, secret, second], capture_output=True,
+                            text=True)
+    assert "Traceback" not in result.stderr, result.stderr
+    assert result.returncode == 3  # something was not taken in
+    assert sorted(p.name for p in (ws / "scans").iterdir()) == ["first.xyz", "second.xyz"]
+    line = next(s for s in result.stdout.splitlines() if "secret.xyz" in s)
+    assert line.startswith("skipped") and "[unreadable]" in line and "permission" in line.lower()
+    assert secret.exists()  # left where it was, for the user to fix
+
+    # the inbox flow's ingest task: the same file in the inbox is left there, the others are ingested
+    inbox = ws / "inbox"
+    shutil.move(secret, inbox / "secret.xyz")
+    _body_xyz(inbox / "third.xyz", 4).chmod(0o666)
+    home = shared_dir / "prefect-home"
+    home.mkdir()
+    home.chmod(0o777)
+    code = ("import json, sys; from tasks.ingest import ingest_inbox_files; "
+            "r = ingest_inbox_files.fn(sys.argv[1], 0); print(json.dumps([(x['source'], x['status'], x['reason']) "
+            "for x in r['records']]))")
+    result = subprocess.run([*prefix, sys.executable, "-c", code, str(ws)], capture_output=True, text=True,
+                            env={**os.environ, "PREFECT_HOME": str(home), "PYTHONPATH": str(PROJECT)}, cwd=PROJECT)
+    assert result.returncode == 0, result.stderr
+    got = {Path(s).name: (status, reason) for s, status, reason in json.loads(result.stdout.splitlines()[-1])}
+    assert got == {"secret.xyz": ("skipped", "unreadable"), "third.xyz": ("ok", "")}
+    assert (inbox / "secret.xyz").exists() and (ws / "scans" / "third.xyz").exists()
+
+
+def test_ingest_takes_flags_before_the_files(tmp_path):
+    """Issue 16, item 8: `bliss ingest WS --copy FILE` (flags before the files) works like `WS FILE --copy`."""
+    ws = tmp_path / "ws"
+    run("init", ws)
+    src = _body_xyz(tmp_path / "one.xyz")
+    result = run("ingest", ws, "--copy", src, "--units", "m", check=False)
+    assert result.returncode == 0, result.stderr
+    assert src.exists() and (ws / "scans" / "one.xyz").exists()

@@ -316,3 +316,45 @@ def test_reingest_quarantined_with_better_options(ws, tmp_path):
 
 def z_up_to_y_up(points):
     return np.stack([points[:, 0], points[:, 2], -points[:, 1]], axis=1)
+
+
+# ---------------------------------------------------------------- permissions and links (issue 16, item 6)
+
+
+@pytest.mark.parametrize("move", [False, True])
+def test_ingest_keeps_the_source_permissions(ws, tmp_path, move):
+    private = write_point_cloud_ply(tmp_path / "private.ply", body_points(seed=1))
+    os.chmod(private, 0o600)
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"garbage")
+    os.chmod(bad, 0o600)
+    recs = ingest_files(ws, [private, bad], move=move)
+    assert [r["status"] for r in recs] == ["ok", "quarantined"]
+    assert (ws.scans_dir / "private.ply").stat().st_mode & 0o777 == 0o600  # not widened to 0644
+    assert (ws.quarantine_dir / "bad.ply").stat().st_mode & 0o777 == 0o600
+
+
+@pytest.mark.parametrize("move", [False, True])
+def test_a_symlink_out_of_the_source_folder_is_refused(ws, tmp_path, move):
+    outside = write_point_cloud_ply(tmp_path / "elsewhere" / "secret.ply", body_points(seed=2))
+    os.chmod(outside, 0o600)
+    src = tmp_path / "upload"
+    src.mkdir()
+    (src / "link.ply").symlink_to(outside)
+    (src / "etc.xyz").symlink_to("/etc/hostname")
+    recs = ingest_files(ws, [src / "link.ply", src / "etc.xyz"], move=move)
+    assert [(r["status"], r["reason"]) for r in recs] == [("skipped", "symlink")] * 2
+    assert "outside its folder" in recs[0]["message"] and str(outside) in recs[0]["message"]
+    assert not any(ws.scans_dir.iterdir()) and not any(ws.quarantine_dir.iterdir())  # nothing copied or moved
+    assert (src / "link.ply").is_symlink() and outside.exists()
+    assert tables.read_table(ws.table_path("scans"), "scans").empty
+
+
+def test_a_symlink_within_its_folder_stores_the_file_not_the_link(ws, tmp_path):
+    real = write_point_cloud_ply(tmp_path / "real.ply", body_points(seed=3))
+    (tmp_path / "alias.ply").symlink_to("real.ply")
+    (rec,) = ingest_files(ws, [tmp_path / "alias.ply"])
+    assert rec["status"] == "ok"
+    stored = ws.scans_dir / "alias.ply"
+    assert not stored.is_symlink() and digest(stored) == digest(real)
+    assert real.exists() and not (tmp_path / "alias.ply").exists()  # the link went, its target stays

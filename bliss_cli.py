@@ -115,6 +115,14 @@ def cmd_scans(args) -> int:
     return 0
 
 
+def cmd_check(args) -> int:
+    from bliss_core.workspace_check import check_workspace
+
+    report = check_workspace(args.workspace, repair=args.repair)
+    print("\n".join(report.lines()))
+    return 0 if report.healthy else 3
+
+
 # ---------------------------------------------------------------- rounds (Prefect flows)
 
 
@@ -173,14 +181,15 @@ def cmd_bootstrap(args) -> int:
 
 
 def cmd_bootstrap_config(args, cfg) -> int:
-    from bliss_core.workspace import Workspace
+    from bliss_core.workspace import Workspace, round_lock
 
     ws = Workspace.open(args.workspace)
-    _prefect_env()
-    from flows import bootstrap
+    with round_lock(ws):  # a second round-running process is refused here, before Prefect starts
+        _prefect_env()
+        from flows import bootstrap
 
-    t = time.perf_counter()
-    result = bootstrap(str(ws.root), rounds=cfg.rounds, config=cfg.to_dict(), template=args.template)
+        t = time.perf_counter()
+        result = bootstrap(str(ws.root), rounds=cfg.rounds, config=cfg.to_dict(), template=args.template)
     _print_rounds(ws)
     print(f"\n{result['stopped']} ({time.perf_counter() - t:.0f} s). Tables: {ws.tables_dir}; models: "
           f"{ws.rounds_dir}; reports: {ws.reports_dir}")
@@ -207,9 +216,13 @@ def cmd_register(args) -> int:
 
     result = register_scans(str(ws.root), [str(s) for s in args.scans], str(args.out), round=args.round,
                             units=args.units, up_axis=args.up_axis)
-    print(f"registered {result['n_ok']} of {result['n_ok'] + result['n_failed']} scan(s) with round "
-          f"{result['round']}: meshes in {args.out}, table {result['table']}")
-    return 0 if result["n_failed"] == 0 else 3
+    n = result["n_ok"] + result["n_fit_failed"] + result["n_failed"]
+    print(f"registered {result['n_ok']} of {n} scan(s) with round {result['round']}"
+          + (f"; the fit of {result['n_fit_failed']} failed (status fit_failed: meshes written, not to be used)"
+             if result["n_fit_failed"] else "")
+          + (f"; {result['n_failed']} could not be registered (see their reason)" if result["n_failed"] else "")
+          + f": meshes in {args.out}, table {result['table']}")
+    return 0 if result["n_ok"] == n else 3
 
 
 def cmd_evaluate(args) -> int:
@@ -485,6 +498,18 @@ def _add_scans(sub) -> None:
     _command(sub, "scans", cmd_scans, "summarize a workspace's scans table")
 
 
+def _add_check(sub) -> None:
+    ck = _command(sub, "check", cmd_check, "check a workspace's tables against its files; --repair rebuilds what "
+                                           "the files allow and reports what it could not",
+                  "Read every table of the workspace and compare it with the files (scans/, quarantine/, "
+                  "rounds/NNN/). With --repair, a damaged table file is kept aside (tables/NAME.parquet.damaged-TIME) "
+                  "and the table rebuilt: scans from the stored files, scores and candidates from "
+                  "rounds/NNN/candidates, rounds from rounds/NNN/round.json, registrations (which cannot be "
+                  "recomputed) from the latest round's snapshot rounds/NNN/registrations.parquet and the ground "
+                  "truth. Exit status 3 when something needs a repair or could not be brought back.")
+    ck.add_argument("--repair", action="store_true", help="rebuild what the files allow")
+
+
 def _add_bootstrap(sub, name: str = "bootstrap") -> None:
     r = _command(sub, name, cmd_bootstrap,
                  "run BLiSS rounds on a workspace (resumable)" if name == "bootstrap" else "same as bootstrap",
@@ -608,8 +633,8 @@ class _OneLineCommands(argparse.HelpFormatter):
             self._action_max_length += 2 * self._indent_increment
 
 
-COMMANDS = (_add_template, _add_init, _add_synth, _add_ingest, _add_scans, _add_bootstrap, _add_run, _add_register,
-            _add_evaluate, _add_demo, _add_status, _add_benchmark, _add_inbox, _add_serve, _add_server)
+COMMANDS = (_add_template, _add_init, _add_synth, _add_ingest, _add_scans, _add_check, _add_bootstrap, _add_run,
+            _add_register, _add_evaluate, _add_demo, _add_status, _add_benchmark, _add_inbox, _add_serve, _add_server)
 """One function per command, in the order `bliss --help` lists them."""
 
 

@@ -21,6 +21,8 @@ from typing import Callable, Iterable
 from bliss_core.config import BlissConfig, data_root
 from bliss_core.models import ModelCache
 from bliss_core.report import write_round_report
+from bliss_core.round_clock import RoundClock
+from bliss_core.round_store import RoundPaths
 from bliss_core.round_steps import commit_round, rebuild_pca, retrain_deformer, start_round
 from bliss_core.scan_steps import evaluate_scan, prepare_pair, register_scan, score_scan
 from bliss_core.selection import accept, threshold
@@ -48,25 +50,29 @@ def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, te
     per_scan = dict(models=models or ModelCache(), log=log)
     plan = start_round(ws, number, cfg, resolve_template_file(template, data_root()), log=log)
     timings = {}
+    clock = RoundClock(RoundPaths.of(ws, number).dir / "attempts.json", t_start)  # seconds over all attempts
 
     t = time.perf_counter()  # 1. the shape space
     rebuild_pca(ws, number, plan["r_pca"], log=log)
     timings["pca"] = time.perf_counter() - t
+    clock.record(timings)
 
     t = time.perf_counter()  # 2. the deformation model, trained on R_DEFORM
     pairs = list(map_fn(partial(prepare_pair, ws, number, **per_scan), plan["r_deform"])) if cfg.trains else []
     model = retrain_deformer(ws, number, pairs, log=log)
     timings["deform"] = time.perf_counter() - t
+    clock.record(timings)
 
     t = time.perf_counter()  # 3. register and score every pending scan; evaluate the eval split
     scores = list(map_fn(partial(register_and_score, ws, number, **per_scan), plan["pending"]))
     list(map_fn(partial(evaluate_scan, ws, number, **per_scan), plan["eval"] if cfg.evaluate_rounds else []))
     timings["register"] = time.perf_counter() - t
+    clock.record(timings)
 
     scores.sort(key=lambda s: s["scan_id"])  # 4. threshold, accept, commit
     th = round_threshold(scores, cfg.threshold_ceiling_mm, log=log)
     decisions = [decide(s, th["threshold_mm"]) for s in scores]
-    timings["total"] = time.perf_counter() - t_start
+    timings = clock.record(timings)  # this attempt's and the earlier ones' (a resumed round did work before)
     row = commit_round(ws, number, plan, decisions, th, timings, log=log)
     write_round_report(ws, number, row, th, scores, model["model_version"])
     return row
@@ -82,9 +88,13 @@ def round_threshold(scores: Iterable[dict], ceiling_mm: float, *, log=None) -> d
     scans that could not be registered (they stay pending)."""
     scores = list(scores)
     log = log or _LOG
-    failed = [s["scan_id"] for s in scores if s.get("status", "ok") != "ok"]
+    failed = [s["scan_id"] for s in scores if s.get("status", "ok") not in ("ok", "fit_failed")]
     if failed:
         log.warning(f"{len(failed)} scan(s) could not be registered and stay pending: {failed[:10]}")
+    fit_failed = [s["scan_id"] for s in scores if s.get("status") == "fit_failed"]
+    if fit_failed:
+        log.warning(f"the fit of {len(fit_failed)} scan(s) failed (not one standing person in A-pose?): never "
+                    f"accepted, they stay pending: {fit_failed[:10]}")
     th = threshold([s.get("chamfer_mm", math.nan) for s in scores], ceiling_mm)
     if th.n_scores == 0:
         log.warning("no scan could be scored this round: nothing will be accepted")

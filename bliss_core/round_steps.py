@@ -24,6 +24,7 @@ from bliss_core.plan import RoundPlan, plan_round
 from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
                                     sha256_arrays, utc_now, write_json)
 from bliss_core.selection import usable_pairs
+from bliss_core.workspace_repair import snapshot_round
 
 __all__ = ["check_plan", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
            "start_round"]
@@ -277,7 +278,9 @@ def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], thresho
     info = round_info(ws, number)
     info.update(status="complete", completed_at=utc_now(), model_version=version,
                 threshold=threshold_info, n_accepted=len(accepted), n_candidates=len(cands),
-                v2v_pca_cm=v2v_pca, v2v_deformer_cm=v2v_deformer, n_eval=int(len(evals)))
+                v2v_pca_cm=v2v_pca, v2v_deformer_cm=v2v_deformer, n_eval=int(len(evals)),
+                seconds={k: float(v) for k, v in timings.items()})
+    snapshot_round(ws, number)  # registrations and scans beside the round's models: `bliss check --repair`
     write_json(paths.info, info)
     log.info(f"round {number} complete: {len(accepted)} of {len(decisions)} scans accepted into the shape space "
              f"(threshold {th:.2f} mm)"

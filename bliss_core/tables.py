@@ -157,6 +157,33 @@ RENAMED_COLUMNS = {"v2v_njf_cm": "v2v_deformer_cm", "v2p_njf_cm": "v2p_deformer_
 """Columns of older versions (old name -> name now), renamed when a table is read."""
 
 
+RECOVERY: dict[str, tuple[str, bool, str]] = {
+    "scans": ("one row per file brought in (id, sha256, units, up axis, split, status)", True,
+              "rebuilt from the files in scans/ and quarantine/ (split, units and up axis from the latest round's "
+              "snapshot rounds/NNN/scans.parquet or the ground truth)"),
+    "registrations": ("the manual registrations and those the rounds accepted", False,
+                      "NOT recomputable: restored from the latest round's snapshot rounds/NNN/registrations.parquet, "
+                      "the accepted candidates of later rounds and, for manual rows, the ground truth in truth/"),
+    "scores": ("every round's Chamfer score and decision per scan", True,
+               "recomputed from the rounds' candidate files rounds/NNN/candidates/"),
+    "candidates": ("every round's registration of each pending scan", True,
+                   "rebuilt from the rounds' candidate files rounds/NNN/candidates/"),
+    "rounds": ("one row of figures per completed round", True, "rebuilt from rounds/NNN/round.json"),
+    "evaluations": ("held-out errors per scan and round", True, "recomputed by `bliss evaluate WORKSPACE`"),
+}
+"""Per table: (what it holds, whether it can be recomputed from the files on disk, how `bliss check --repair`
+brings it back). Error messages name it, so that nobody deletes a table that cannot be recomputed."""
+
+
+def recovery_hint(name: str, path: Path) -> str:
+    """What a damaged table file held and what to do: `bliss check` (never a bare 'delete it')."""
+    what, _, how = RECOVERY.get(name, ("", True, ""))
+    root = Path(path).parent.parent
+    return (f"it holds {what}; {how}. Run `bliss check {root} --repair`: it keeps the damaged file beside the "
+            "table and rebuilds what the workspace's files allow, reporting what it could not; do not delete it"
+            if what else "restore it from a backup")
+
+
 def schema_for(name_or_schema: str | pa.Schema) -> pa.Schema:
     """The schema of a table given its name ('scans', ...) or the schema itself."""
     if isinstance(name_or_schema, pa.Schema):
@@ -315,19 +342,20 @@ def read_arrow(path, name_or_schema: str | pa.Schema) -> pa.Table:
     except (pa.ArrowException, OSError) as exc:
         raise WorkspaceError(
             f"cannot read table {table_name(schema)!r} from {path}: {exc}; "
-            "restore it from a backup or delete it to recompute"
+            + recovery_hint(table_name(schema), path)
         ) from None
     table = _renamed(table, schema)
     missing = [n for n in schema.names if n not in table.schema.names]
     if missing:
         raise WorkspaceError(
-            f"table file {path} lacks column(s) {missing} of table {table_name(schema)!r}; "
-            "it was written by another version: delete it to recompute"
+            f"table file {path} lacks column(s) {missing} of table {table_name(schema)!r} (written by another "
+            "version?); " + recovery_hint(table_name(schema), path)
         )
     try:
         return table.select(schema.names).cast(schema)
     except (pa.ArrowException, ValueError) as exc:
-        raise WorkspaceError(f"table file {path} does not match table {table_name(schema)!r}: {exc}") from None
+        raise WorkspaceError(f"table file {path} does not match table {table_name(schema)!r}: {exc}; "
+                             + recovery_hint(table_name(schema), path)) from None
 
 
 def _renamed(table: pa.Table, schema: pa.Schema) -> pa.Table:

@@ -26,6 +26,8 @@ import os
 import re
 import shutil
 import stat
+import sys
+import threading
 import time
 import unicodedata
 from dataclasses import dataclass
@@ -40,6 +42,7 @@ except ImportError:  # pragma: no cover - not POSIX
 
 from . import tables
 from .errors import ConfigError, ScanError, WorkspaceError
+from .plausibility import check_standing_body
 from .scan_io import DEFAULT_MIN_POINTS, Scan, check_options, read_scan, sha256_file
 
 FORMAT_VERSION = 1
@@ -222,9 +225,10 @@ def return_orphans(ws: Workspace) -> list[Path]:
 
 
 @contextlib.contextmanager
-def workspace_lock(ws: Workspace, name: str):
+def workspace_lock(ws: Workspace, name: str, holder: str = ""):
     """Hold `.<name>.lock` in the workspace exclusively, or raise WorkspaceError at once when another
-    process holds it. The lock is an flock: it goes away with its process, so a crash leaves none behind."""
+    process holds it (naming it: pid, `holder`, since when). The lock is an flock: it goes away with its
+    process, so a crash leaves none behind."""
     path = ws.root / f".{name}.lock"
     if fcntl is None:  # pragma: no cover
         yield
@@ -238,7 +242,8 @@ def workspace_lock(ws: Workspace, name: str):
             raise WorkspaceError(f"another {name} is running on workspace {ws.root} ({holder}; lock {path}); "
                                  "wait for it to finish") from None
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"pid {os.getpid()} since {datetime.now(timezone.utc).isoformat(timespec='seconds')}".encode(), 0)
+        who = f"pid {os.getpid()}" + (f" ({holder})" if holder else "")
+        os.pwrite(fd, f"{who} since {datetime.now(timezone.utc).isoformat(timespec='seconds')}".encode(), 0)
         try:
             yield
         finally:
@@ -246,6 +251,37 @@ def workspace_lock(ws: Workspace, name: str):
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+_held_round_locks: dict[str, int] = {}  # workspace root -> nesting depth of round_lock in this process
+_held_round_locks_guard = threading.Lock()
+
+
+@contextlib.contextmanager
+def round_lock(ws: Workspace):
+    """Hold the workspace's round lock `.round.lock` (one round-running process per workspace), or raise
+    WorkspaceError at once naming the process that holds it. Re-entrant within a process: `bliss bootstrap`
+    takes it before Prefect starts, the bootstrap flow and its rounds take it again."""
+    key = str(ws.root.resolve())
+    with _held_round_locks_guard:
+        depth = _held_round_locks.get(key, 0)
+        if depth:
+            _held_round_locks[key] = depth + 1
+    if depth:
+        try:
+            yield
+        finally:
+            with _held_round_locks_guard:
+                _held_round_locks[key] -= 1
+        return
+    with workspace_lock(ws, "round", holder=f"bliss {' '.join(sys.argv[1:2])}".strip()):
+        with _held_round_locks_guard:
+            _held_round_locks[key] = 1
+        try:
+            yield
+        finally:
+            with _held_round_locks_guard:
+                _held_round_locks.pop(key, None)
 
 
 def ingest_files(
@@ -305,6 +341,7 @@ def ingest_files(
             else:
                 try:
                     scan = read_scan(src, units, up_axis, min_points=min_points)
+                    check_standing_body(scan.points, src)  # one person, upright
                     row.update(status="ok", n_points=scan.n_points, units=scan.units, up_axis=scan.up_axis)
                     message = f"{scan.n_points} points, units {scan.units}, {scan.up_axis} up"
                 except ScanError as exc:

@@ -17,7 +17,7 @@ from prefect.logging import get_run_logger
 from bliss_core import tables
 from bliss_core.config import BlissConfig
 from bliss_core.plan import plan_round
-from bliss_core.workspace import Workspace
+from bliss_core.workspace import Workspace, round_lock
 from flows._runtime import (artifact_key, completed_rounds, local_cluster_kwargs, make_task_runner, plain,
                             prepare_flow_process, resolve_template)
 from flows.round import round_flow
@@ -42,7 +42,7 @@ def bootstrap(workspace: str, rounds: int | None = None, config: dict | None = N
         log.info(f"{ws.root} already has {len(done)} completed round(s); continuing from round {start}")
     rows, stopped = [], f"reached the round limit ({cfg.rounds})"
     t0 = time.perf_counter()
-    with _cluster(cfg) as cfg:
+    with round_lock(ws), _cluster(cfg) as cfg:  # one round-running process per workspace
         for number in range(start, cfg.rounds + 1):
             plan = plan_round(tables.read_table(ws.table_path("scans"), tables.SCANS),
                               tables.read_table(ws.table_path("registrations"), tables.REGISTRATIONS), number)

@@ -28,6 +28,8 @@ from bliss_core import tables
 from bliss_core.config import BlissConfig
 from bliss_core.errors import BlissError
 from bliss_core.report import write_round_report
+from bliss_core.round_clock import RoundClock
+from bliss_core.round_store import RoundPaths
 from bliss_core.workspace import Workspace
 from flows._runtime import Progress, artifact_key, cpu_count, plain, png_data_url, resolve_template
 from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
@@ -52,10 +54,12 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     workspace = str(ws.root)
     plan = start_round(workspace, number, cfg.to_dict(), resolve_template(template))
     timings = {}
+    clock = RoundClock(RoundPaths.of(ws, number).dir / "attempts.json", t_start)  # seconds over all attempts
 
     t = time.perf_counter()  # 1. the shape space
     rebuild_pca(workspace, number, plan["r_pca"])
     timings["pca"] = time.perf_counter() - t
+    clock.record(timings)
 
     t = time.perf_counter()  # 2. the deformation model, trained on R_DEFORM
     pairs = []
@@ -64,6 +68,7 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
         pairs = _results(prepare_pair.map(unmapped(workspace), unmapped(number), plan["r_deform"]))
     model = retrain_deformer(workspace, number, pairs)
     timings["deform"] = time.perf_counter() - t
+    clock.record(timings)
 
     t = time.perf_counter()  # 3. register every pending scan (and the eval split), scoring each when registered
     evals = plan["eval"] if cfg.evaluate_rounds else []
@@ -80,6 +85,7 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
         if not future.state.is_completed():
             crashed.append(_describe(future))
         progress.step()
+        clock.record(timings, register=time.perf_counter() - t)
     scores, more = _collect(scored)
     _, more_eval = _collect(evaluated)
     crashed = sorted(set(crashed + more + more_eval))
@@ -91,7 +97,9 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     scores.sort(key=lambda s: s["scan_id"])  # 4. threshold, prune, commit
     th = compute_threshold(scores, cfg.threshold_ceiling_mm)
     decisions = _results(prune_scan.map(scores, unmapped(th["threshold_mm"])))
-    timings["total"] = time.perf_counter() - t_start
+    timings = clock.record(timings)  # this attempt's and the earlier ones' (a resumed round did work before)
+    if clock.n_attempts > 1:
+        log.info(f"round {number}: {clock.n_attempts} attempts, {timings['total']:.0f} s of work in all")
     row = commit_round(workspace, number, plan, decisions, th, timings)
     _publish(ws, number, row, th, scores, model)
     return plain(row)

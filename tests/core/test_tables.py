@@ -227,3 +227,17 @@ def test_concurrent_upserts_lose_no_rows(tmp_path):
         th.join()
     assert len(tables.read_table(path, "scores")) == 24
     assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
+
+
+@pytest.mark.parametrize("name, recomputable", [("registrations", False), ("scores", True), ("scans", True)])
+def test_a_damaged_table_says_what_it_holds_and_points_at_bliss_check(tmp_path, name, recomputable):
+    """Issue 16, item 1: no 'delete it to recompute' for a table whose rows nothing recomputes."""
+    path = tmp_path / "ws" / "tables" / f"{name}.parquet"
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not parquet")
+    with pytest.raises(WorkspaceError) as info:
+        tables.read_table(path, name)
+    message = str(info.value)
+    assert "delete it to recompute" not in message and "do not delete it" in message
+    assert f"bliss check {tmp_path / 'ws'} --repair" in message
+    assert ("NOT recomputable" in message) == (not recomputable)

@@ -157,6 +157,19 @@ def test_a_killed_round_resumes_to_the_tables_of_an_uninterrupted_run(bootstrapp
     assert all(after[name] == stamp for name, stamp in done_before.items())  # no scan registered twice
     assert len(after) == 6
 
+    # issue 16, item 9: seconds_total counts the killed attempt's work too, not only the rerun's
+    from datetime import datetime
+
+    started = datetime.fromisoformat(read_json(RoundPaths(ws / "rounds", 1).info)["started_at"]).timestamp()
+    killed_lower = min(done_before.values()) / 1e9 - started - 1.0  # it had registered a scan by then
+    rerun = [stamp for name, stamp in after.items() if name not in done_before]
+    rerun_lower = (max(rerun) - min(rerun)) / 1e9  # the rerun registered the others
+    attempts = json.loads((ws / "rounds" / "001" / "attempts.json").read_text())["attempts"]
+    assert len(attempts) == 2
+    total = float(tables.read_table(ws / "tables" / "rounds.parquet", "rounds")["seconds_total"].iloc[0])
+    assert total >= killed_lower + rerun_lower, (total, killed_lower, rerun_lower, attempts)
+    assert total == pytest.approx(sum(a["total"] for a in attempts.values()))
+
 
 def test_bad_settings_fail_before_any_work(tiny_workspace, tmp_path):
     from flows import bootstrap

@@ -106,6 +106,8 @@ def round_threshold(scores: Iterable[dict], ceiling_mm: float, *, log=None) -> d
 
 
 def decide(score: dict, threshold_mm: float) -> dict:
-    """A scan's decision: accepted into R_PCA when its score is below the round's threshold."""
+    """A scan's decision: accepted into R_PCA when it was registered (status ok: not a failed fit) and its
+    score is below the round's threshold."""
     return dict(scan_id=score["scan_id"], chamfer_mm=score.get("chamfer_mm", math.nan),
-                accepted=accept(float(score.get("chamfer_mm", math.nan)), float(threshold_mm)))
+                accepted=score.get("status", "ok") == "ok"
+                and accept(float(score.get("chamfer_mm", math.nan)), float(threshold_mm)))

@@ -12,6 +12,9 @@ Every rejection raises one `ScanError` whose `reason` is one of REASONS:
   non_finite        NaN or infinite coordinates
   too_few_points    fewer than `min_points` points
   implausible_size  body height not 0.5-2.5 m (or 500-2500 mm), in the given or detected units
+Ingest and `bliss register` also refuse what is not one person standing upright (bliss_core.plausibility):
+  not_a_body        two people, an object, a sphere, a box
+  upside_down       the narrow end (a head) on the floor, the wide one (feet) at the top
 
 Units and up axis are detected unless given: the height (robust extent along the up axis) decides
 metres (0.5-2.5) or millimetres (500-2500); the up axis is whichever of y and z has the larger

@@ -27,6 +27,7 @@ from bliss_core.register import deform_pair, evaluate_registration, register_poi
 from bliss_core.report import write_mesh_ply
 from bliss_core.round_store import (RoundPaths, load_candidate, round_config, save_npz, sha256_arrays,
                                     stored_model)
+from bliss_core.selection import fit_status
 from bliss_core.workspace import load_scan
 
 __all__ = ["evaluate_scan", "prepare_pair", "register_file", "register_scan", "score_scan"]
@@ -92,11 +93,13 @@ def register_scan(ws, number: int, scan_id: str, *, models: ModelCache | None = 
     path = RoundPaths.of(ws, number).candidate(scan_id)
     sha = _sha256_of(ws, scan_id)
     found = load_candidate(path, dict(scan_id=scan_id, scan_sha256=sha, model_version=version))
+    cfg = round_config(ws, number)
+    ceiling = cfg.fit.max_fit_chamfer_mm
     if found is not None:
         meta = found[0]
-        return dict(scan_id=scan_id, status="ok", path=str(path), model_version=version, reused=True,
-                    fit_chamfer_mm=meta["fit_chamfer_mm"], converged=meta["converged"], seconds=meta["seconds"])
-    cfg = round_config(ws, number)
+        return dict(scan_id=scan_id, status=fit_status(meta["fit_chamfer_mm"], ceiling), path=str(path),
+                    model_version=version, reused=True, fit_chamfer_mm=meta["fit_chamfer_mm"],
+                    converged=meta["converged"], seconds=meta["seconds"])
     try:
         model = models.round_model(ws, number)
         scan = load_scan(ws, scan_id)
@@ -110,7 +113,11 @@ def register_scan(ws, number: int, scan_id: str, *, models: ModelCache | None = 
                 fit_chamfer_mm=reg.fit_chamfer_mm, converged=reg.converged, message=reg.message, seconds=seconds)
     save_npz(path, meta, verts=reg.verts.astype(np.float32), x0=reg.x0.astype(np.float32),
              posed=reg.posed.astype(np.float32), pose=reg.pose, betas=reg.betas)
-    return dict(scan_id=scan_id, status="ok", path=str(path), model_version=version, reused=False,
+    status = fit_status(reg.fit_chamfer_mm, ceiling)
+    if status != "ok":
+        (log or _LOG).warning(f"scan {scan_id}: the fit failed ({reg.message or 'fit Chamfer too high'}); it is "
+                              "not accepted this round and stays pending")
+    return dict(scan_id=scan_id, status=status, path=str(path), model_version=version, reused=False,
                 fit_chamfer_mm=reg.fit_chamfer_mm, converged=reg.converged, seconds=seconds)
 
 
@@ -143,6 +150,8 @@ def score_scan(ws, number: int, registration: dict, *, log=None) -> dict:
         except BlissError as exc:
             registration = failed_record(scan_id, exc, "score", log)
             status = "failed"
+    elif status == "fit_failed":  # not scored: it must not widen the round's threshold, nor be accepted
+        fit_mm = float(registration["fit_chamfer_mm"])
     seconds = float(registration.get("seconds", 0.0)) + time.perf_counter() - t0
     tables.upsert_rows(ws.table_path("scores"), tables.SCORES, [dict(
         round=number, scan_id=scan_id, chamfer_mm=chamfer_mm, fit_chamfer_mm=fit_mm, threshold_mm=math.nan,
@@ -194,6 +203,7 @@ def register_file(ws, number: int, scan_path: str, out_dir: str, stem: str, unit
     OUT/<stem>.canonical.ply and OUT/<stem>.posed.ply (template topology and vertex order; the posed one
     in the scan's own frame, in metres). Returns the scan's row of registrations.parquet
     (`tables.REGISTER_OUTPUT`)."""
+    from bliss_core.plausibility import check_standing_body
     from bliss_core.scan_io import UNITS, read_scan
 
     t0 = time.perf_counter()
@@ -206,6 +216,7 @@ def register_file(ws, number: int, scan_path: str, out_dir: str, stem: str, unit
                units="", canonical_path="", posed_path="", round=number, model_version=version)
     try:
         scan = read_scan(scan_path, units, up_axis, min_points=100)
+        check_standing_body(scan.points, scan_path)
         row.update(sha256=scan.sha256, units=scan.units, to_pipeline=scan.to_pipeline.ravel().tolist())
         reg, chamfer_mm = _register_and_score(models.round_model(ws, number), scan.points, cfg)
     except BlissError as exc:
@@ -217,7 +228,10 @@ def register_file(ws, number: int, scan_path: str, out_dir: str, stem: str, unit
     faces = models.round_model(ws, number).template.faces
     canonical_path = write_mesh_ply(out / f"{stem}.canonical.ply", reg.verts, faces)
     posed_path = write_mesh_ply(out / f"{stem}.posed.ply", posed_file, faces)
-    row.update(status="ok", chamfer_mm=chamfer_mm, fit_chamfer_mm=reg.fit_chamfer_mm, converged=reg.converged,
-               message=reg.message, betas=reg.betas.tolist(), pose=reg.pose.tolist(),
-               canonical_path=str(canonical_path), posed_path=str(posed_path), seconds=time.perf_counter() - t0)
+    status = fit_status(reg.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm)
+    message = reg.message if status == "ok" else (f"the fit failed: {reg.message or 'fit Chamfer too high'}; check "
+                                                  "that the file holds one person standing in A-pose")
+    row.update(status=status, reason="" if status == "ok" else "fit_failed", chamfer_mm=chamfer_mm,
+               fit_chamfer_mm=reg.fit_chamfer_mm, converged=reg.converged, message=message,
+               betas=reg.betas.tolist(), pose=reg.pose.tolist(), canonical_path=str(canonical_path), posed_path=str(posed_path), seconds=time.perf_counter() - t0)
     return row

@@ -22,6 +22,12 @@ def pair_usable(fit_chamfer_mm: float, max_fit_chamfer_mm: float) -> bool:
     return bool(math.isfinite(fit_chamfer_mm) and fit_chamfer_mm <= max_fit_chamfer_mm)
 
 
+def fit_status(fit_chamfer_mm: float, max_fit_chamfer_mm: float) -> str:
+    """'ok', or 'fit_failed' when the projection g(S) did not fit the scan (its Chamfer is not finite or above
+    the fit's ceiling `FitConfig.max_fit_chamfer_mm`): such a registration is never accepted by a round."""
+    return "ok" if pair_usable(float(fit_chamfer_mm), max_fit_chamfer_mm) else "fit_failed"
+
+
 def usable_pairs(pairs: Sequence[Mapping], max_fit_chamfer_mm: float) -> tuple[list[Mapping], list[str]]:
     """(the prepared pairs to train on, sorted by scan id; the ids of those left out because their fit
     failed). `pairs` are records of prepared pairs (status, scan_id, fit_chamfer_mm); failed ones are dropped."""

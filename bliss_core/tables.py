@@ -126,7 +126,8 @@ REGISTER_OUTPUT = _schema(
     _field("scan", pa.string(), doc="the scan file as given"),
     _field("stem", pa.string(), doc="output name: DIR/<stem>.canonical.ply, DIR/<stem>.posed.ply"),
     _field("sha256", pa.string(), doc="'' when the file could not be read"),
-    _field("status", pa.string(), doc="'ok' or 'failed'"),
+    _field("status", pa.string(), doc="'ok', 'fit_failed' (registered, but the fit failed: not to be used) or "
+                                      "'failed' (not registered)"),
     _field("reason", pa.string(), doc="failure code ('' when ok), e.g. unreadable, implausible_size"),
     _field("message", pa.string()),
     _field("chamfer_mm", pa.float64(), doc="posed registration vs scan (NaN when failed)"),

@@ -59,13 +59,18 @@ def register_scans(workspace: str, scans: list[str], out: str, round: int | None
     rows = [f.result() for f in futures]
     table = tables.write_table(REGISTER_OUTPUT, rows, out_dir / "registrations.parquet")
     ok = [r for r in rows if r["status"] == "ok"]
+    fit_failed = [r for r in rows if r["status"] == "fit_failed"]
     for r in rows:
         if r["status"] == "ok":
             log.info(f"{r['scan']}: registered, Chamfer {r['chamfer_mm']:.1f} mm -> {r['posed_path']}")
+        elif r["status"] == "fit_failed":
+            log.warning(f"{r['scan']}: NOT registered, the fit failed (fit Chamfer {r['fit_chamfer_mm']:.1f} mm): "
+                        f"{r['message']}; its meshes are in {out_dir} for a look")
         else:
             log.warning(f"{r['scan']}: not registered ({r['reason']}): {r['message']}")
     create_table_artifact(
         table=[plain({k: r[k] for k in ("scan", "status", "reason", "chamfer_mm", "fit_chamfer_mm", "posed_path")})
                for r in rows],
         key=artifact_key(ws, "register"), description=f"scans registered with round {number} of {ws.root}")
-    return dict(table=str(table), round=number, model_version=version, n_ok=len(ok), n_failed=len(rows) - len(ok))
+    return dict(table=str(table), round=number, model_version=version, n_ok=len(ok), n_fit_failed=len(fit_failed),
+                n_failed=len(rows) - len(ok) - len(fit_failed))

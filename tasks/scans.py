@@ -45,7 +45,8 @@ def score_scan(workspace: str, number: int, registration: dict) -> dict:
 
 @task(name="prune_scan", task_run_name="prune-{score[scan_id]}", **NO_CACHE_OPTIONS)
 def prune_scan(score: dict, threshold_mm: float) -> dict:
-    """Accept the candidate into R_PCA when its score is below the round's threshold (`round.decide`)."""
+    """Accept the candidate into R_PCA when it was registered (not a failed fit) and its score is below the
+    round's threshold (`round.decide`)."""
     return core_round.decide(score, threshold_mm)
 
 

@@ -17,13 +17,21 @@ from tests.conftest import PROJECT
 BLISS = [sys.executable, str(PROJECT / "bliss_cli.py")]
 
 
+def _body(rng, n=6000):
+    """(n, 3) points of a crude person 1.7 m tall (z up, metres): two legs, a torso, a head."""
+    parts = [((-0.1, 0, 0.4), (0.06, 0.06, 0.4)), ((0.1, 0, 0.4), (0.06, 0.06, 0.4)),
+             ((0, 0, 1.12), (0.2, 0.12, 0.33)), ((0, 0, 1.58), (0.08, 0.1, 0.12))]
+    out = [rng.uniform(-1, 1, (n // 4, 3)) * half + centre for centre, half in parts]
+    return np.concatenate(out)
+
+
 def run(*args, check=True, env_columns=None):
     env = None if env_columns is None else {**os.environ, "COLUMNS": str(env_columns)}
     return subprocess.run([*BLISS, *map(str, args)], capture_output=True, text=True, check=check, env=env)
 
 
-COMMANDS = ("template", "init", "synth", "ingest", "scans", "bootstrap", "run", "register", "evaluate", "demo",
-            "status", "benchmark", "inbox", "serve", "server")
+COMMANDS = ("template", "init", "synth", "ingest", "scans", "check", "bootstrap", "run", "register", "evaluate",
+            "demo", "status", "benchmark", "inbox", "serve", "server")
 
 
 def _command_lines(help_text: str) -> dict[str, str]:
@@ -71,7 +79,7 @@ def test_ingest_accepts_good_files_and_quarantines_bad_ones_with_reasons(tmp_pat
     ws = tmp_path / "ws"
     run("init", ws)
     rng = np.random.default_rng(0)
-    body = rng.uniform(-1, 1, (5000, 3)) * [0.2, 0.12, 0.85] + [0, 0, 0.85]  # a 1.7 m box of points
+    body = _body(rng)  # 1.7 m tall
     np.savetxt(tmp_path / "good.xyz", body * 1000)  # millimetres
     (tmp_path / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n")
     result = run("ingest", ws, tmp_path / "good.xyz", tmp_path / "broken.ply", check=False)
@@ -90,8 +98,7 @@ def test_errors_are_reported_without_a_traceback(tmp_path):
 
 
 def _body_xyz(path, seed=0):
-    rng = np.random.default_rng(seed)
-    np.savetxt(path, rng.uniform(-1, 1, (5000, 3)) * [0.2, 0.12, 0.85] + [0, 0, 0.85])
+    np.savetxt(path, _body(np.random.default_rng(seed)))
     return path
 
 

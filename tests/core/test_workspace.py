@@ -358,3 +358,43 @@ def test_a_symlink_within_its_folder_stores_the_file_not_the_link(ws, tmp_path):
     stored = ws.scans_dir / "alias.ply"
     assert not stored.is_symlink() and digest(stored) == digest(real)
     assert real.exists() and not (tmp_path / "alias.ply").exists()  # the link went, its target stays
+
+
+# ---------------------------------------------------------------- one person standing (issue 16, item 4)
+
+
+def _sphere(n=20000, seed=0):
+    d = np.random.default_rng(seed).normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True) * 0.85 + [0, 0, 0.85]
+
+
+def _box(size=(0.6, 0.4, 1.7), n=20000, seed=0):
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-1, 1, (n, 3))
+    face = rng.integers(0, 3, n)
+    q[np.arange(n), face] = np.sign(q[np.arange(n), face])  # on the box's surface
+    return q * np.array(size) / 2 + [0, 0, size[2] / 2]
+
+
+def _upside_down(points):
+    out = points.copy()
+    out[:, 2], out[:, 1] = out[:, 2].max() - out[:, 2], -out[:, 1]  # 180 degrees about x
+    return out
+
+
+def test_ingest_refuses_what_is_not_one_standing_person(ws, tmp_path):
+    files = {
+        "person.ply": (body_points(seed=1), ("ok", "")),
+        "sphere.ply": (_sphere(), ("quarantined", "not_a_body")),
+        "box.ply": (_box(), ("quarantined", "not_a_body")),
+        "column.ply": (_box((0.3, 0.25, 1.7)), ("quarantined", "not_a_body")),
+        "two.ply": (np.concatenate([body_points(seed=2), body_points(seed=3) + [0.6, 0, 0]]),
+                    ("quarantined", "not_a_body")),
+        "upside.ply": (_upside_down(body_points(seed=4)), ("quarantined", "upside_down")),
+    }
+    paths = [write_point_cloud_ply(tmp_path / name, pts) for name, (pts, _) in files.items()]
+    recs = ingest_files(ws, paths)
+    assert {Path(r["source"]).name: (r["status"], r["reason"]) for r in recs} == {n: e for n, (_, e) in files.items()}
+    upside = next(r for r in recs if r["reason"] == "upside_down")
+    assert "turn it over" in upside["message"] and "upside.ply" in upside["message"]
+    assert "upside_down" in (ws.quarantine_dir / "upside.ply.reason.txt").read_text()

@@ -186,3 +186,12 @@ def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_fi
     reg = register_scan.fn(str(ws), 1, plan["pending"][0])
     _, arrays = load_candidate(reg["path"])
     assert not np.array_equal(arrays["verts"], arrays["x0"])  # X' = f(X0, S), not X0
+
+
+def test_a_failed_fit_is_never_accepted():
+    """Issue 16, item 4: a registration whose fit failed is not accepted, whatever its score."""
+    from tasks import prune_scan
+
+    good = prune_scan.fn(dict(scan_id="a", status="ok", chamfer_mm=3.0), 5.0)
+    failed = prune_scan.fn(dict(scan_id="b", status="fit_failed", chamfer_mm=3.0), 5.0)
+    assert good["accepted"] and not failed["accepted"]

@@ -208,11 +208,20 @@ def _print_rounds(ws) -> None:
 
 
 def cmd_register(args) -> int:
+    from bliss_core.errors import ConfigError
     from bliss_core.workspace import Workspace
 
     ws = Workspace.open(args.workspace)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; give a folder for the meshes and registrations.parquet "
+                          "(it is created when missing)")
     _prefect_env()
     from flows import register_scans
+    from flows._runtime import latest_round
+    from tasks import MODELS
+
+    MODELS.round_model(ws, latest_round(ws, args.round))  # a missing or damaged model fails here, before the flow
 
     result = register_scans(str(ws.root), [str(s) for s in args.scans], str(args.out), round=args.round,
                             units=args.units, up_axis=args.up_axis)

@@ -17,7 +17,7 @@ import numpy as np
 
 from bliss_core.config import BlissConfig
 from bliss_core.deformers import Deformer, NJFDeformer, NoDeformer, NonRigidDeformer
-from bliss_core.errors import WorkspaceError
+from bliss_core.errors import BlissError, WorkspaceError
 from bliss_core.fit import FitModel
 from bliss_core.round_store import RoundPaths, read_json, round_config, round_info, sha256_arrays, stored_model
 from bliss_core.template import Template
@@ -163,7 +163,10 @@ class ModelCache:
         template = self.template(ws, number)
 
         def load():
-            model = load_round_model(template, paths.pca, paths.njf if info["njf_version"] else None, config)
+            try:
+                model = load_round_model(template, paths.pca, paths.njf if info["njf_version"] else None, config)
+            except (OSError, BlissError) as exc:  # a model file of the round missing or damaged
+                raise WorkspaceError(model_files_hint(ws, number, exc)) from None
             if model.version != info["model_version"]:
                 raise WorkspaceError(f"the models of round {number} in {paths.dir} do not match its model.json "
                                      f"({model.version} vs {info['model_version']}); delete the round folder to "
@@ -171,6 +174,16 @@ class ModelCache:
             return model
 
         return self.get(("model", _template_key(ws, number), info["model_version"]), load)
+
+
+def model_files_hint(ws, number: int, exc: BaseException) -> str:
+    """What to do when a completed round's model files (pca.npz, njf.safetensors) cannot be loaded: `bliss`
+    commands, not Python functions (the models of a completed round are not retrained: its accepted
+    registrations belong to them)."""
+    what = str(exc).split(";")[0].rstrip(".")
+    return (f"the model of round {number} of {ws.root} cannot be loaded ({what}): restore the round's folder "
+            f"{RoundPaths.of(ws, number).dir} from a backup, or use another round (`bliss register {ws.root} SCAN... "
+            f"--out DIR --round N`; `bliss status {ws.root}` lists the rounds)")
 
 
 def _template_key(ws, number: int) -> str:

@@ -30,6 +30,10 @@ Dimension letters: V vertices, F faces, B batch (any leading dimensions written 
 
 from __future__ import annotations
 
+import atexit
+import gc
+import weakref
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -155,20 +159,38 @@ def connected_components(faces: np.ndarray, n_verts: int) -> tuple[int, np.ndarr
 
 
 class _CholmodFactor:
-    """Sparse Cholesky factor of a symmetric positive definite matrix (cholespy / CHOLMOD)."""
+    """Sparse Cholesky factor of a symmetric positive definite matrix (cholespy / CHOLMOD).
+
+    Every factor is released at interpreter exit (`_release_native_solvers`): a cholespy solver still alive when
+    its extension module is torn down makes nanobind print eight lines of "leaked instances" warnings at the end
+    of every command (the factors live on in per-process model caches until then)."""
 
     backend = "cholmod"
 
     def __init__(self, A: sp.csr_matrix):
         self._solver = cholespy.CholeskySolverD(A.shape[0], A.indptr.astype(np.int32), A.indices.astype(np.int32),
                                                 A.data.astype(np.float64), cholespy.MatrixType.CSR)
+        _LIVE_FACTORS.add(self)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """A^-1 b for b (n,) or (n, k), float64."""
+        if self._solver is None:
+            raise RuntimeError("this Poisson factor was released at interpreter exit")
         b = np.ascontiguousarray(b, dtype=np.float64)
         x = np.empty_like(b)
         self._solver.solve(b, x)
         return x
+
+
+_LIVE_FACTORS: "weakref.WeakSet[_CholmodFactor]" = weakref.WeakSet()
+
+
+@atexit.register
+def _release_native_solvers() -> None:
+    """Drop every live cholespy solver before the interpreter tears its module down (see _CholmodFactor)."""
+    for factor in list(_LIVE_FACTORS):
+        factor._solver = None
+    gc.collect()
 
 
 class _LUFactor:

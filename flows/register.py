@@ -51,6 +51,8 @@ def register_scans(workspace: str, scans: list[str], out: str, round: int | None
     number = latest_round(ws, round)
     version = stored_model(ws, number)["model_version"]
     out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"the output folder {out_dir} is a file; give a folder (it is created when missing)")
     out_dir.mkdir(parents=True, exist_ok=True)
     stems = output_stems(scans)
     log.info(f"registering {len(scans)} scan(s) with the model of round {number} ({version}) into {out_dir}")

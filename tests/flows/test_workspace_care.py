@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from bliss_core import tables
+from bliss_core.tables import REGISTER_OUTPUT
 from tests.conftest import PROJECT
 from tests.flows.conftest import TEST_CONFIG, assert_same_tables, copy_workspace, read_tables
 
@@ -107,3 +108,54 @@ def test_a_second_round_process_on_a_workspace_is_refused_at_once(tiny_workspace
     finally:
         os.killpg(first.pid, signal.SIGKILL)
         first.wait()
+
+
+def _cone(n=20000, seed=0):
+    """A cone 1.7 m tall on a 0.35 m radius base: narrow top, wide bottom, like a person to the ingest check,
+    nothing like one to the fit."""
+    rng = np.random.default_rng(seed)
+    z = 1.7 * (1 - np.sqrt(rng.random(n)))  # uniform on the surface
+    a = rng.uniform(0, 2 * np.pi, n)
+    r = 0.35 * (1 - z / 1.7)
+    return np.stack([r * np.cos(a), r * np.sin(a), z], axis=1)
+
+
+def test_register_refuses_non_bodies_flags_failed_fits_and_explains_errors(bootstrapped, tmp_path, api_url):
+    """Issue 16, items 4 and 8 at `bliss register`."""
+    from tests.ops.scans import ply_bytes, scan_points, variant
+
+    ws = copy_workspace(bootstrapped[0], tmp_path / "ws")
+    env = dict(os.environ, PREFECT_API_URL=api_url)
+    person = variant(scan_points(ws, "scan-00020"), seed=1)
+    upside = person.copy()
+    upside[:, 2], upside[:, 1] = upside[:, 2].max() - upside[:, 2], -upside[:, 1]
+    rng = np.random.default_rng(0)
+    sphere = rng.normal(size=(20000, 3))
+    sphere = sphere / np.linalg.norm(sphere, axis=1, keepdims=True) * 0.85 + [0, 0, 0.85]
+    files = {}
+    for name, pts in dict(person=person, upside=upside, sphere=sphere, cone=_cone()).items():
+        files[name] = tmp_path / f"{name}.ply"
+        files[name].write_bytes(ply_bytes(pts))
+    out = tmp_path / "out"
+    result = bliss("register", ws, *files.values(), "--out", out, env=env)
+    assert result.returncode == 3 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert "nanobind" not in result.stderr and "leaked" not in result.stderr  # item 10: the Poisson solver released
+    rows = tables.read_table(out / "registrations.parquet", REGISTER_OUTPUT).set_index("stem")
+    assert rows.loc["person", "status"] == "ok"
+    assert tuple(rows.loc["upside", ["status", "reason"]]) == ("failed", "upside_down")
+    assert tuple(rows.loc["sphere", ["status", "reason"]]) == ("failed", "not_a_body")
+    assert tuple(rows.loc["cone", ["status", "reason"]]) == ("fit_failed", "fit_failed")
+    assert "registered 1 of 4" in result.stdout and "the fit of 1 failed" in result.stdout
+    assert "2 could not be registered" in result.stdout
+
+    # --out naming a file
+    afile = tmp_path / "afile.txt"
+    afile.write_text("x")
+    result = bliss("register", ws, files["person"], "--out", afile, env=env)
+    assert result.returncode == 2 and "Traceback" not in result.stderr and "is a file" in result.stderr
+
+    # a round's deformation model missing: a message naming bliss commands, not Python functions
+    (ws / "rounds" / "002" / "njf.safetensors").unlink()
+    result = bliss("register", ws, files["person"], "--out", tmp_path / "out2", env=env)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert "njf.safetensors" in result.stderr and "--round" in result.stderr and "train_njf" not in result.stderr

@@ -351,7 +351,7 @@ def server_env(host: str = "127.0.0.1", port: int = 4200, database_url: str | No
         raise ConfigError("the auth string must be USER:PASSWORD (e.g. --auth admin:a-long-secret)")
     if not loopback and not auth:
         raise ConfigError(f"the server would listen on {host}, beyond this machine, without authentication: "
-                          "pass --auth USER:PASSWORD (or set PREFECT_SERVER_API_AUTH_STRING); clients then set "
+                          "pass --auth-file FILE (USER:PASSWORD on its first line) or set PREFECT_SERVER_API_AUTH_STRING; clients then set "
                           "PREFECT_API_AUTH_STRING to the same string")
     env = {"PREFECT_SERVER_API_HOST": host, "PREFECT_SERVER_API_PORT": str(int(port)),
            "PREFECT_UI_API_URL": ui_api_url or f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{int(port)}/api",
@@ -373,17 +373,40 @@ def mask_password(url: str) -> str:
     return re.sub(r"(//[^:/@]+:)[^@]*@", r"\1***@", url)
 
 
+def server_auth(args) -> str | None:
+    """The server's auth string: --auth-file (its first line), else $PREFECT_SERVER_API_AUTH_STRING, else --auth
+    (which every user of the machine sees in `ps` while the command starts: warned against)."""
+    from bliss_core.errors import ConfigError
+
+    if args.auth_file:
+        try:
+            lines = Path(args.auth_file).read_text().splitlines()
+        except OSError as exc:
+            raise ConfigError(f"cannot read the auth file {args.auth_file}: {exc.strerror or exc}; it must hold "
+                              "USER:PASSWORD on its first line") from None
+        auth = lines[0].strip() if lines else ""
+        if not auth:
+            raise ConfigError(f"the auth file {args.auth_file} is empty; write USER:PASSWORD on its first line")
+        return auth
+    if args.auth:
+        print("bliss server: warning: --auth puts the password in the process list (ps) and the shell history; "
+              "use --auth-file FILE or the environment variable PREFECT_SERVER_API_AUTH_STRING", file=sys.stderr)
+        return args.auth
+    return os.environ.get("PREFECT_SERVER_API_AUTH_STRING") or None
+
+
 def cmd_server(args) -> int:
     env = server_env(args.host, args.port, args.database_url or os.environ.get("PREFECT_API_DATABASE_CONNECTION_URL"),
-                     args.auth or os.environ.get("PREFECT_SERVER_API_AUTH_STRING"), args.ui_api_url)
+                     server_auth(args), args.ui_api_url)
     db = mask_password(env.get("PREFECT_API_DATABASE_CONNECTION_URL", "")) or "SQLite in $PREFECT_HOME"
     print(f"Prefect server on http://{args.host}:{args.port} (UI and API; the UI calls {env['PREFECT_UI_API_URL']}), "
           f"database {db}, basic auth {'on' if 'PREFECT_SERVER_API_AUTH_STRING' in env else 'off (loopback only)'}. "
           f"Clients: PREFECT_API_URL=http://{args.host}:{args.port}/api", flush=True)
-    prefect = Path(sys.executable).with_name("prefect")
-    argv = [str(prefect)] if prefect.is_file() else [sys.executable, "-m", "prefect"]
-    argv += ["server", "start", "--host", args.host, "--port", str(args.port)]
-    os.execve(argv[0], argv, {**os.environ, **env})  # the server replaces this process: signals reach it
+    # `prefect server start` in flows/_server.py (its API docs behind the auth too); the auth string travels in
+    # the environment, not on the command line. The server replaces this process: signals reach it.
+    argv = [sys.executable, "-m", "flows._server", "--host", args.host, "--port", str(args.port)]
+    path = os.pathsep.join(p for p in (str(PROJECT_ROOT), os.environ.get("PYTHONPATH")) if p)
+    os.execve(argv[0], argv, {**os.environ, **env, "PYTHONPATH": path})
     return 0  # pragma: no cover
 
 
@@ -627,8 +650,10 @@ def _add_server(sub) -> None:
     se.add_argument("--port", type=int, default=4200)
     se.add_argument("--database-url", help="postgresql+asyncpg://USER:PASSWORD@HOST:5432/DB (default: "
                                            "$PREFECT_API_DATABASE_CONNECTION_URL, else SQLite)")
-    se.add_argument("--auth", metavar="USER:PASSWORD", help="basic auth string (default: "
-                                                            "$PREFECT_SERVER_API_AUTH_STRING)")
+    se.add_argument("--auth-file", metavar="FILE", help="basic auth: a file whose first line is USER:PASSWORD "
+                                                         "(the way to pass it; or $PREFECT_SERVER_API_AUTH_STRING)")
+    se.add_argument("--auth", metavar="USER:PASSWORD", help="basic auth string on the command line: visible to every "
+                                                            "user in `ps`, prefer --auth-file")
     se.add_argument("--ui-api-url", help="API URL as the browser reaches it (default http://HOST:PORT/api)")
 
 

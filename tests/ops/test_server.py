@@ -126,8 +126,11 @@ def postgres():
 
 @pytest.fixture(scope="module")
 def secured(postgres):
-    """`bliss server --host 0.0.0.0 --auth ...`, on PostgreSQL where it is installed."""
-    args = ["--host", "0.0.0.0", "--auth", AUTH]
+    """`bliss server --host 0.0.0.0 --auth-file FILE`, on PostgreSQL where it is installed."""
+    auth_file = Path(tempfile.mkdtemp(prefix="bliss-auth-")) / "auth"
+    auth_file.write_text(AUTH + "\n")
+    auth_file.chmod(0o600)
+    args = ["--host", "0.0.0.0", "--auth-file", str(auth_file)]
     if postgres is not None:
         args += ["--database-url", postgres.url]
     server = Server(*args, auth=AUTH)
@@ -144,6 +147,37 @@ def test_requests_without_credentials_are_refused(secured):
     with secured.client() as c:
         assert c.post("/flows/filter", json={}).status_code == 200
     assert "basic auth on" in secured.log()
+
+
+def test_only_the_probes_and_the_ui_shell_answer_without_credentials(secured):
+    """Issue 16, item 7: what README says is open is what is open; the secret is not on any command line."""
+    import httpx
+
+    with httpx.Client(base_url=secured.url, timeout=30) as c:
+        for path in ("/docs", "/redoc", "/openapi.json", "/api/docs", "/api/redoc", "/api/openapi.json",
+                     "/api/flows/filter"):
+            assert c.get(path).status_code == 401, path
+        assert c.get("/api/health").status_code == 200 and c.get("/api/ready").status_code == 200  # probes
+        settings = c.get("/ui-settings")  # the UI shell: where the API is and that it wants basic auth
+        assert settings.status_code == 200 and settings.json()["auth"] == "BASIC"
+        assert AUTH.split(":")[1] not in settings.text
+        assert c.get("/", headers={"accept": "text/html"}, follow_redirects=True).status_code == 200
+    with httpx.Client(base_url=secured.url, timeout=30, auth=tuple(AUTH.split(":", 1))) as c:
+        assert c.get("/api/openapi.json").status_code == 200 and c.get("/docs").status_code == 200
+    commands = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert AUTH.split(":")[1] not in commands  # --auth-file: the password never is in `ps`
+
+
+def test_auth_on_the_command_line_is_warned_against(tmp_path):
+    run = subprocess.run([*BLISS, "server", "--host", "0.0.0.0", "--port", "0", "--auth", AUTH], env=base_env(),
+                         cwd=PROJECT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2  # port 0 refused, after the warning
+    assert "--auth-file" in run.stderr and "ps" in run.stderr
+    empty = tmp_path / "auth"
+    empty.write_text("")
+    run = subprocess.run([*BLISS, "server", "--auth-file", empty], env=base_env(), cwd=PROJECT, capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 2 and "is empty" in run.stderr
 
 
 def test_a_client_with_the_auth_string_runs_flows(secured):

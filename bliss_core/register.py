@@ -26,6 +26,7 @@ from bliss_core.chamfer import ScanIndex, chamfer
 from bliss_core.deformers import unpose_scan
 from bliss_core.fit import FitModel, project_scan
 from bliss_core.models import RoundModel
+from bliss_core.subsample import subsample_points
 from bliss_core.template import Template
 
 __all__ = ["ScanRegistration", "deform_pair", "evaluate_registration", "pose_registration", "register_points",
@@ -58,7 +59,7 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
     """Register scan points (P, 3; pipeline frame: metres, z up, floor z=0) with a round's model: g, then f,
     then posing (module doc, stages 1-3). Raises ScanError for unusable points."""
     t0 = time.perf_counter()
-    points = np.asarray(points, dtype=np.float64)
+    points = np.asarray(subsample_points(points), dtype=np.float64)  # bounded time and memory, any scan size
     fit = project_scan(model.fit_model, points)  # 1. g
     t1 = time.perf_counter()
     fit_pose = np.asarray(fit.pose, dtype=np.float64)
@@ -76,11 +77,13 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
 def score_registration(posed, points, *, trim_fraction: float = 0.0, threads: int | None = None) -> float:
     """D(S): two-sided Chamfer (mm) of a posed registration (V, 3) to the scan points (P, 3), both metres;
     `trim_fraction` in [0, 1) of the scan points farthest from the registration left out."""
+    points = subsample_points(points)  # the points the registration was made from
     return float(chamfer(posed, ScanIndex(points), trim_fraction=trim_fraction, threads=threads).chamfer_mm)
 
 
 def deform_pair(fit_model: FitModel, points) -> tuple[np.ndarray, np.ndarray, Any]:
     """Inputs of a training pair of f for scan points (P, 3): (X0 (V, 3), the un-posed scan (P, 3), the fit)."""
+    points = subsample_points(points)  # at most MAX_REGISTRATION_POINTS, the same ones every time
     fit = project_scan(fit_model, points)
     canonical = unpose_scan(fit_model.template, np.asarray(points, np.float64), fit.x0, fit.pose)
     return fit.x0, canonical, fit

@@ -301,3 +301,15 @@ def test_implausible_size(tmp_path, scale):
     path = write_point_cloud_ply(tmp_path / "odd.ply", body_points() * scale)  # 10 m, 1.7 mm, 85 m
     err = assert_rejected(path, "implausible_size")
     assert "metres" in str(err) and "millimetres" in str(err)
+
+
+def test_registration_uses_a_bounded_deterministic_subsample():
+    """Issue 16 (perf): whatever the scan size, registration sees at most MAX_REGISTRATION_POINTS points."""
+    from bliss_core.subsample import MAX_REGISTRATION_POINTS, subsample_points
+
+    small = body_points(6000)
+    assert np.array_equal(subsample_points(small), small)  # a scan of the presets' size is used whole
+    big = np.random.default_rng(1).normal(size=(MAX_REGISTRATION_POINTS * 3 + 7, 3)).astype(np.float32)
+    a, b = subsample_points(big), subsample_points(big.copy())
+    assert a.shape == (MAX_REGISTRATION_POINTS, 3) and np.array_equal(a, b)  # bounded and reproducible
+    assert np.isin(a[:, 0], big[:, 0]).all()  # a subset of the scan's own points

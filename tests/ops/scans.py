@@ -29,3 +29,12 @@ def ply_bytes(points: np.ndarray) -> bytes:
 
 def xyz_bytes(points: np.ndarray, scale: float = 1.0) -> bytes:
     return "\n".join(f"{x:.2f} {y:.2f} {z:.2f}" for x, y, z in points * scale).encode() + b"\n"
+
+
+def crude_body(seed: int, n: int = 3000) -> np.ndarray:
+    """(n, 3) points of a crude person 1.7 m tall (metres, z up): two legs, a torso, a head: it passes the ingest
+    rules, including the one-standing-person check (a plain box does not)."""
+    rng = np.random.default_rng(seed)
+    parts = [((-0.1, 0, 0.4), (0.06, 0.06, 0.4)), ((0.1, 0, 0.4), (0.06, 0.06, 0.4)),
+             ((0, 0, 1.12), (0.2, 0.12, 0.33)), ((0, 0, 1.58), (0.08, 0.1, 0.12))]
+    return np.concatenate([rng.uniform(-1, 1, (n // 4, 3)) * half + centre for centre, half in parts])

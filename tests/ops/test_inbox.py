@@ -15,13 +15,12 @@ from bliss_core import tables
 from bliss_core.errors import ConfigError, WorkspaceError
 from bliss_core.workspace import Workspace, ingest_files, ready_inbox_files, return_orphans, workspace_lock
 from tests.conftest import PROJECT
-from tests.ops.scans import xyz_bytes
+from tests.ops.scans import crude_body, xyz_bytes
 
 
 def _body(seed: int) -> np.ndarray:
-    """A crude body-sized point cloud (1.7 m tall box of 3,000 points) that passes the ingest rules."""
-    rng = np.random.default_rng(seed)
-    return rng.uniform((-0.25, -0.15, 0.0), (0.25, 0.15, 1.7), size=(3000, 3))
+    """A crude body (1.7 m tall, 3,000 points) that passes the ingest rules."""
+    return crude_body(seed)
 
 
 def test_ready_files_are_complete_and_quiet(tmp_path):

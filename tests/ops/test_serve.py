@@ -22,7 +22,7 @@ from bliss_core.workspace import Workspace, workspace_lock
 from tests.conftest import PROJECT
 from tests.ops.browser import Browser, chromium_path
 from tests.ops.conftest import BLISS, free_port, stop_process, wait_until
-from tests.ops.scans import ply_bytes, scan_points, variant, xyz_bytes
+from tests.ops.scans import crude_body, ply_bytes, scan_points, variant, xyz_bytes
 
 SETTLE_S, INTERVAL_S = 2.0, 5.0
 ROUND_AT = 10  # the tiny preset has 6 pending scans; batch one brings 4 more good ones
@@ -224,7 +224,7 @@ def test_two_ingests_cannot_run_at_once(ops_server, tmp_path):
     """`bliss inbox` (the ingest flow once) refuses to run while another ingest holds the workspace, and
     leaves the inbox alone; once the lock is free it ingests."""
     ws = Workspace.create(tmp_path / "locked")
-    body = np.random.default_rng(0).uniform((-0.25, -0.15, 0.0), (0.25, 0.15, 1.7), size=(3000, 3))
+    body = crude_body(0)
     (ws.inbox_dir / "body.xyz").write_bytes(xyz_bytes(body))
     os.utime(ws.inbox_dir / "body.xyz", (time.time() - 60,) * 2)
     inbox = [*BLISS, "inbox", str(ws.root), "--settle", "1"]

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ScanError
+from .subsample import subsample_points
 
 SLICE = 0.1  # fraction of the height in the top and bottom slices
 MAX_HEAD_WIDTH = 0.25  # of the height
@@ -52,7 +53,7 @@ def check_standing_body(points, path=None) -> None:
     points = np.asarray(points)
     if len(points) < MIN_POINTS:
         return
-    height, top, bottom = slice_widths(points)
+    height, top, bottom = slice_widths(subsample_points(points))  # percentiles of 200k points: bounded time
     where = f"scan {path}: " if path is not None else ""
     if top > MIN_FOOT_TO_HEAD * bottom:
         raise ScanError(

@@ -263,8 +263,16 @@ def _validate(points: np.ndarray, path: Path, min_points: int) -> None:
 
 def robust_extent(values: np.ndarray) -> float:
     """Extent of 1-D values between the EXTENT_PERCENTILES (ignores a few outliers)."""
-    lo, hi = np.percentile(values, EXTENT_PERCENTILES)
+    lo, hi = np.percentile(_bounded(values), EXTENT_PERCENTILES)
     return float(hi - lo)
+
+
+def _bounded(values: np.ndarray) -> np.ndarray:
+    """`values`, or for a scan of more than MAX_REGISTRATION_POINTS points the fixed subsample of them
+    (bliss_core.subsample): the percentiles of units, up axis and floor cost the same whatever the size."""
+    from .subsample import subsample_points
+
+    return subsample_points(values)
 
 
 def _pipeline_transform(points: np.ndarray, path: Path, units: str | None, up_axis: str | None):
@@ -289,7 +297,7 @@ def _pipeline_transform(points: np.ndarray, path: Path, units: str | None, up_ax
     z = points @ linear[2]  # pipeline z of every point
     matrix = np.eye(4)
     matrix[:3, :3] = linear
-    matrix[2, 3] = -np.percentile(z, FLOOR_PERCENTILE)  # floor at z = 0
+    matrix[2, 3] = -np.percentile(_bounded(z), FLOOR_PERCENTILE)  # floor at z = 0
     return matrix, units, up_axis
 
 

@@ -181,7 +181,8 @@ def cmd_bootstrap(args) -> int:
 
 
 def cmd_bootstrap_config(args, cfg) -> int:
-    from bliss_core.workspace import Workspace, round_lock
+    from bliss_core.locks import round_lock
+    from bliss_core.workspace import Workspace
 
     ws = Workspace.open(args.workspace)
     with round_lock(ws):  # a second round-running process is refused here, before Prefect starts
@@ -351,7 +352,8 @@ def server_env(host: str = "127.0.0.1", port: int = 4200, database_url: str | No
         raise ConfigError("the auth string must be USER:PASSWORD (e.g. --auth admin:a-long-secret)")
     if not loopback and not auth:
         raise ConfigError(f"the server would listen on {host}, beyond this machine, without authentication: "
-                          "pass --auth-file FILE (USER:PASSWORD on its first line) or set PREFECT_SERVER_API_AUTH_STRING; clients then set "
+                          "pass --auth-file FILE (USER:PASSWORD on its first line) or set "
+                          "PREFECT_SERVER_API_AUTH_STRING; clients then set "
                           "PREFECT_API_AUTH_STRING to the same string")
     env = {"PREFECT_SERVER_API_HOST": host, "PREFECT_SERVER_API_PORT": str(int(port)),
            "PREFECT_UI_API_URL": ui_api_url or f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{int(port)}/api",

@@ -233,5 +233,6 @@ def register_file(ws, number: int, scan_path: str, out_dir: str, stem: str, unit
                                                   "that the file holds one person standing in A-pose")
     row.update(status=status, reason="" if status == "ok" else "fit_failed", chamfer_mm=chamfer_mm,
                fit_chamfer_mm=reg.fit_chamfer_mm, converged=reg.converged, message=message,
-               betas=reg.betas.tolist(), pose=reg.pose.tolist(), canonical_path=str(canonical_path), posed_path=str(posed_path), seconds=time.perf_counter() - t0)
+               betas=reg.betas.tolist(), pose=reg.pose.tolist(), canonical_path=str(canonical_path),
+               posed_path=str(posed_path), seconds=time.perf_counter() - t0)
     return row

@@ -318,8 +318,8 @@ def _rebuild_rounds(ws, frames, complete):
                          n_pending=int(plan.get("n_pending", 0)),
                          threshold_mm=float((info.get("threshold") or {}).get("threshold_mm", nan)),
                          n_accepted=int(info.get("n_accepted", 0)), v2v_pca_cm=info.get("v2v_pca_cm"),
-                         v2v_deformer_cm=info.get("v2v_deformer_cm"), seconds_pca=float(seconds.get("pca", nan)),
-                         seconds_deform=float(seconds.get("deform", nan)),
+                         v2v_deformer_cm=info.get("v2v_deformer_cm", info.get("v2v_njf_cm")),  # older round.json
+                         seconds_pca=float(seconds.get("pca", nan)), seconds_deform=float(seconds.get("deform", nan)),
                          seconds_register=float(seconds.get("register", nan)),
                          seconds_total=float(seconds.get("total", nan))))
     df = pd.DataFrame(rows, columns=tables.ROUNDS.names) if rows else tables.ROUNDS.empty_table().to_pandas()

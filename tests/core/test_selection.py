@@ -7,7 +7,7 @@ import pytest
 
 from bliss_core.config import BlissConfig
 from bliss_core.errors import ConfigError
-from bliss_core.selection import accept, pair_usable, threshold, usable_pairs
+from bliss_core.selection import accept, fit_status, pair_usable, threshold, usable_pairs
 
 
 class TestThreshold:
@@ -47,3 +47,21 @@ def test_usable_pairs_sorts_and_drops_failed_fits_and_failed_pairs():
              dict(scan_id="c", status="ok", fit_chamfer_mm=99.0), dict(scan_id="d", status="failed")]
     used, failed = usable_pairs(pairs, max_fit_chamfer_mm=10.0)
     assert [p["scan_id"] for p in used] == ["a", "b"] and failed == ["c"]
+
+
+def test_a_registration_whose_fit_failed_has_status_fit_failed():
+    """Issue 16, item 4: a fit Chamfer above the fit's ceiling (or not finite) is fit_failed, never ok."""
+    assert fit_status(10.0, 25.0) == "ok"
+    assert fit_status(30.0, 25.0) == fit_status(math.nan, 25.0) == "fit_failed"
+
+
+def test_a_failed_fit_neither_widens_the_threshold_nor_is_accepted():
+    """round_threshold counts the scored scans only (a fit_failed scan scores NaN); decide never accepts one."""
+    from bliss_core.round import decide, round_threshold
+
+    scores = [dict(scan_id="a", status="ok", chamfer_mm=10.0), dict(scan_id="b", status="ok", chamfer_mm=12.0),
+              dict(scan_id="c", status="fit_failed", chamfer_mm=math.nan)]
+    th = round_threshold(scores, ceiling_mm=100)
+    assert th["n_scores"] == 2 and th["threshold_mm"] == pytest.approx(10.0 + 1.0)  # min + std of 10 and 12
+    assert not decide(dict(scan_id="d", status="fit_failed", chamfer_mm=1.0), th["threshold_mm"])["accepted"]
+    assert decide(scores[0], th["threshold_mm"])["accepted"]

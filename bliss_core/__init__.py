@@ -4,7 +4,10 @@ Modules, one concept each:
 - body model: `template` (the template, skeleton, skinning, joint regressor), `template_build` (anny-7k from
   Anny), `anny_body` (the only module that imports anny), `skinning` (forward kinematics, LBS, inverse LBS);
 - data: `scanner` (the virtual 4-tower body scanner; `scanner_config` its settings), `synth` (synthetic collections), `scan_io` (reading and
-  validating scans), `workspace` (the folder contract and ingest), `tables` (every Parquet schema, atomic writes);
+  validating scans), `subsample` (the bounded point subset registration uses), `plausibility` (one standing
+  person?), `workspace` (the folder contract and ingest), `locks` (one process per kind of work on a workspace),
+  `workspace_check` and `workspace_repair` (`bliss check`: the tables against the files, and their rebuilds),
+  `tables` (every Parquet schema, atomic writes);
 - the method: `chamfer` and `metrics`, `shape_space` (PCA), `fit` (the projection g(S)), `poisson` (the Poisson
   system), the NJF deformation network f (`njf_config` its settings, `njf_inputs` its per-face features,
   `pose_correction`, `njf_network`, `njf` training and inference, `njf_checkpoint`), `baselines` (non-rigid
@@ -13,7 +16,8 @@ Modules, one concept each:
   (the Deformer protocol: none, njf, displacement, edge), `models` (a round's model, its version, the model
   cache), `register` (the per-scan path g -> deformer -> pose, and the score), `selection` (threshold,
   acceptance, usable pairs), `round_store` (a round's files and their I/O), `round_steps` and `scan_steps` (the
-  steps on a workspace), `round` (`run_round`: Algorithm 1 in plain Python);
+  steps on a workspace), `round_clock` (a round's seconds over its attempts), `round` (`run_round`: Algorithm 1
+  in plain Python);
 - support: `report` (rendering: PNG figures, markdown, PLY meshes, the machine), `checks` (setting type checks),
   `threads` (compute thread counts), `errors` (the error hierarchy).
 

@@ -22,7 +22,7 @@ from bliss_core.fit import FitModel
 from bliss_core.round_store import RoundPaths, read_json, round_config, round_info, sha256_arrays, stored_model
 from bliss_core.template import Template
 
-__all__ = ["ModelCache", "RoundModel", "load_round_model", "make_deformer", "model_version",
+__all__ = ["ModelCache", "RoundModel", "load_round_model", "make_deformer", "model_files_hint", "model_version",
            "njf_checkpoint_version", "template_content_digest"]
 
 

@@ -13,7 +13,7 @@ import numpy as np
 from bliss_core.checks import is_number
 from bliss_core.errors import ConfigError
 
-__all__ = ["Threshold", "accept", "pair_usable", "threshold", "usable_pairs"]
+__all__ = ["Threshold", "accept", "fit_status", "pair_usable", "threshold", "usable_pairs"]
 
 
 def pair_usable(fit_chamfer_mm: float, max_fit_chamfer_mm: float) -> bool:

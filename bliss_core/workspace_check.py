@@ -162,9 +162,7 @@ def _check_consistency(ws, frames, complete, report) -> None:
             if df is None:
                 continue
             absent = sorted(set(complete) - set(int(r) for r in df["round"]))
-            if name == "scores":  # a round that scored nothing has no rows; the candidates tell
-                absent = [r for r in absent if candidate_files(ws, r, complete[r])]
-            if name == "candidates":
+            if name in ("scores", "candidates"):  # a round that registered nothing has no rows: its files tell
                 absent = [r for r in absent if candidate_files(ws, r, complete[r])]
             if absent:
                 checks[name].state = "inconsistent"
@@ -173,9 +171,9 @@ def _check_consistency(ws, frames, complete, report) -> None:
             checks["evaluations"].state = "ok"
             checks["evaluations"].detail = "absent (recomputed by `bliss evaluate`)"
     regs = frames["registrations"]
-    manual_needed = manual_needed(ws, scans)
+    needed = manual_needed(ws, scans)
     if regs is None:
-        if checks["registrations"].state == "missing" and not complete and not manual_needed:
+        if checks["registrations"].state == "missing" and not complete and not needed:
             checks["registrations"].state, checks["registrations"].detail = "ok", "no registrations yet"
         return
     short = []
@@ -184,7 +182,7 @@ def _check_consistency(ws, frames, complete, report) -> None:
         if have < int(info.get("n_accepted", 0)):
             short.append(f"round {number}: {have} of {info['n_accepted']} accepted")
     manual = set(regs.loc[regs["source"] == "manual", "scan_id"])
-    no_manual = sorted(manual_needed - manual)
+    no_manual = sorted(needed - manual)
     if no_manual:
         short.append(f"{len(no_manual)} scan(s) of the registered splits without their manual registration")
     if short:

@@ -16,8 +16,8 @@ from prefect.logging import get_run_logger
 
 from bliss_core import tables
 from bliss_core.config import BlissConfig
-from bliss_core.plan import plan_round
 from bliss_core.locks import round_lock
+from bliss_core.plan import plan_round
 from bliss_core.workspace import Workspace
 from flows._runtime import (artifact_key, completed_rounds, local_cluster_kwargs, make_task_runner, plain,
                             prepare_flow_process, resolve_template)

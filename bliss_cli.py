@@ -92,7 +92,11 @@ def cmd_ingest(args) -> int:
     for r in records:
         reason = f"[{r['reason']}] " if r["reason"] else ""
         print(f"{r['status']:12s} {r['scan_id'] or '-':24s} {reason}{r['message']}")
-    return 0 if all(r["status"] != "quarantined" for r in records) else 3
+    # 3 when a file was quarantined or not taken in (unreadable, missing, a link out of its folder); a copy of a
+    # scan already there (skipped as a duplicate with --copy) is not a failure
+    failed = [r for r in records if r["status"] == "quarantined"
+              or (r["status"] == "skipped" and r["reason"] != "duplicate")]
+    return 3 if failed else 0
 
 
 def cmd_scans(args) -> int:
@@ -109,6 +113,14 @@ def cmd_scans(args) -> int:
     for row in bad.itertuples():
         print(f"quarantined: {row.path} ({row.reason})")
     return 0
+
+
+def cmd_check(args) -> int:
+    from bliss_core.workspace_check import check_workspace
+
+    report = check_workspace(args.workspace, repair=args.repair)
+    print("\n".join(report.lines()))
+    return 0 if report.healthy else 3
 
 
 # ---------------------------------------------------------------- rounds (Prefect flows)
@@ -169,14 +181,16 @@ def cmd_bootstrap(args) -> int:
 
 
 def cmd_bootstrap_config(args, cfg) -> int:
+    from bliss_core.locks import round_lock
     from bliss_core.workspace import Workspace
 
     ws = Workspace.open(args.workspace)
-    _prefect_env()
-    from flows import bootstrap
+    with round_lock(ws):  # a second round-running process is refused here, before Prefect starts
+        _prefect_env()
+        from flows import bootstrap
 
-    t = time.perf_counter()
-    result = bootstrap(str(ws.root), rounds=cfg.rounds, config=cfg.to_dict(), template=args.template)
+        t = time.perf_counter()
+        result = bootstrap(str(ws.root), rounds=cfg.rounds, config=cfg.to_dict(), template=args.template)
     _print_rounds(ws)
     print(f"\n{result['stopped']} ({time.perf_counter() - t:.0f} s). Tables: {ws.tables_dir}; models: "
           f"{ws.rounds_dir}; reports: {ws.reports_dir}")
@@ -196,17 +210,30 @@ def _print_rounds(ws) -> None:
 
 
 def cmd_register(args) -> int:
+    from bliss_core.errors import ConfigError
     from bliss_core.workspace import Workspace
 
     ws = Workspace.open(args.workspace)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; give a folder for the meshes and registrations.parquet "
+                          "(it is created when missing)")
     _prefect_env()
     from flows import register_scans
+    from flows._runtime import latest_round
+    from tasks import MODELS
+
+    MODELS.round_model(ws, latest_round(ws, args.round))  # a missing or damaged model fails here, before the flow
 
     result = register_scans(str(ws.root), [str(s) for s in args.scans], str(args.out), round=args.round,
                             units=args.units, up_axis=args.up_axis)
-    print(f"registered {result['n_ok']} of {result['n_ok'] + result['n_failed']} scan(s) with round "
-          f"{result['round']}: meshes in {args.out}, table {result['table']}")
-    return 0 if result["n_failed"] == 0 else 3
+    n = result["n_ok"] + result["n_fit_failed"] + result["n_failed"]
+    print(f"registered {result['n_ok']} of {n} scan(s) with round {result['round']}"
+          + (f"; the fit of {result['n_fit_failed']} failed (status fit_failed: meshes written, not to be used)"
+             if result["n_fit_failed"] else "")
+          + (f"; {result['n_failed']} could not be registered (see their reason)" if result["n_failed"] else "")
+          + f": meshes in {args.out}, table {result['table']}")
+    return 0 if result["n_ok"] == n else 3
 
 
 def cmd_evaluate(args) -> int:
@@ -327,7 +354,8 @@ def server_env(host: str = "127.0.0.1", port: int = 4200, database_url: str | No
         raise ConfigError("the auth string must be USER:PASSWORD (e.g. --auth admin:a-long-secret)")
     if not loopback and not auth:
         raise ConfigError(f"the server would listen on {host}, beyond this machine, without authentication: "
-                          "pass --auth USER:PASSWORD (or set PREFECT_SERVER_API_AUTH_STRING); clients then set "
+                          "pass --auth-file FILE (USER:PASSWORD on its first line) or set "
+                          "PREFECT_SERVER_API_AUTH_STRING; clients then set "
                           "PREFECT_API_AUTH_STRING to the same string")
     env = {"PREFECT_SERVER_API_HOST": host, "PREFECT_SERVER_API_PORT": str(int(port)),
            "PREFECT_UI_API_URL": ui_api_url or f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{int(port)}/api",
@@ -349,17 +377,40 @@ def mask_password(url: str) -> str:
     return re.sub(r"(//[^:/@]+:)[^@]*@", r"\1***@", url)
 
 
+def server_auth(args) -> str | None:
+    """The server's auth string: --auth-file (its first line), else $PREFECT_SERVER_API_AUTH_STRING, else --auth
+    (which every user of the machine sees in `ps` while the command starts: warned against)."""
+    from bliss_core.errors import ConfigError
+
+    if args.auth_file:
+        try:
+            lines = Path(args.auth_file).read_text().splitlines()
+        except OSError as exc:
+            raise ConfigError(f"cannot read the auth file {args.auth_file}: {exc.strerror or exc}; it must hold "
+                              "USER:PASSWORD on its first line") from None
+        auth = lines[0].strip() if lines else ""
+        if not auth:
+            raise ConfigError(f"the auth file {args.auth_file} is empty; write USER:PASSWORD on its first line")
+        return auth
+    if args.auth:
+        print("bliss server: warning: --auth puts the password in the process list (ps) and the shell history; "
+              "use --auth-file FILE or the environment variable PREFECT_SERVER_API_AUTH_STRING", file=sys.stderr)
+        return args.auth
+    return os.environ.get("PREFECT_SERVER_API_AUTH_STRING") or None
+
+
 def cmd_server(args) -> int:
     env = server_env(args.host, args.port, args.database_url or os.environ.get("PREFECT_API_DATABASE_CONNECTION_URL"),
-                     args.auth or os.environ.get("PREFECT_SERVER_API_AUTH_STRING"), args.ui_api_url)
+                     server_auth(args), args.ui_api_url)
     db = mask_password(env.get("PREFECT_API_DATABASE_CONNECTION_URL", "")) or "SQLite in $PREFECT_HOME"
     print(f"Prefect server on http://{args.host}:{args.port} (UI and API; the UI calls {env['PREFECT_UI_API_URL']}), "
           f"database {db}, basic auth {'on' if 'PREFECT_SERVER_API_AUTH_STRING' in env else 'off (loopback only)'}. "
           f"Clients: PREFECT_API_URL=http://{args.host}:{args.port}/api", flush=True)
-    prefect = Path(sys.executable).with_name("prefect")
-    argv = [str(prefect)] if prefect.is_file() else [sys.executable, "-m", "prefect"]
-    argv += ["server", "start", "--host", args.host, "--port", str(args.port)]
-    os.execve(argv[0], argv, {**os.environ, **env})  # the server replaces this process: signals reach it
+    # `prefect server start` in flows/_server.py (its API docs behind the auth too); the auth string travels in
+    # the environment, not on the command line. The server replaces this process: signals reach it.
+    argv = [sys.executable, "-m", "flows._server", "--host", args.host, "--port", str(args.port)]
+    path = os.pathsep.join(p for p in (str(PROJECT_ROOT), os.environ.get("PYTHONPATH")) if p)
+    os.execve(argv[0], argv, {**os.environ, **env, "PYTHONPATH": path})
     return 0  # pragma: no cover
 
 
@@ -483,6 +534,18 @@ def _add_scans(sub) -> None:
     _command(sub, "scans", cmd_scans, "summarize a workspace's scans table")
 
 
+def _add_check(sub) -> None:
+    ck = _command(sub, "check", cmd_check, "check a workspace's tables against its files; --repair rebuilds what "
+                                           "the files allow and reports what it could not",
+                  "Read every table of the workspace and compare it with the files (scans/, quarantine/, "
+                  "rounds/NNN/). With --repair, a damaged table file is kept aside (tables/NAME.parquet.damaged-TIME) "
+                  "and the table rebuilt: scans from the stored files, scores and candidates from "
+                  "rounds/NNN/candidates, rounds from rounds/NNN/round.json, registrations (which cannot be "
+                  "recomputed) from the latest round's snapshot rounds/NNN/registrations.parquet and the ground "
+                  "truth. Exit status 3 when something needs a repair or could not be brought back.")
+    ck.add_argument("--repair", action="store_true", help="rebuild what the files allow")
+
+
 def _add_bootstrap(sub, name: str = "bootstrap") -> None:
     r = _command(sub, name, cmd_bootstrap,
                  "run BLiSS rounds on a workspace (resumable)" if name == "bootstrap" else "same as bootstrap",
@@ -591,8 +654,10 @@ def _add_server(sub) -> None:
     se.add_argument("--port", type=int, default=4200)
     se.add_argument("--database-url", help="postgresql+asyncpg://USER:PASSWORD@HOST:5432/DB (default: "
                                            "$PREFECT_API_DATABASE_CONNECTION_URL, else SQLite)")
-    se.add_argument("--auth", metavar="USER:PASSWORD", help="basic auth string (default: "
-                                                            "$PREFECT_SERVER_API_AUTH_STRING)")
+    se.add_argument("--auth-file", metavar="FILE", help="basic auth: a file whose first line is USER:PASSWORD "
+                                                         "(the way to pass it; or $PREFECT_SERVER_API_AUTH_STRING)")
+    se.add_argument("--auth", metavar="USER:PASSWORD", help="basic auth string on the command line: visible to every "
+                                                            "user in `ps`, prefer --auth-file")
     se.add_argument("--ui-api-url", help="API URL as the browser reaches it (default http://HOST:PORT/api)")
 
 
@@ -606,8 +671,8 @@ class _OneLineCommands(argparse.HelpFormatter):
             self._action_max_length += 2 * self._indent_increment
 
 
-COMMANDS = (_add_template, _add_init, _add_synth, _add_ingest, _add_scans, _add_bootstrap, _add_run, _add_register,
-            _add_evaluate, _add_demo, _add_status, _add_benchmark, _add_inbox, _add_serve, _add_server)
+COMMANDS = (_add_template, _add_init, _add_synth, _add_ingest, _add_scans, _add_check, _add_bootstrap, _add_run,
+            _add_register, _add_evaluate, _add_demo, _add_status, _add_benchmark, _add_inbox, _add_serve, _add_server)
 """One function per command, in the order `bliss --help` lists them."""
 
 
@@ -619,8 +684,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
+    """parse_args, except that the file lists of `ingest` and `register` may come after options
+    (`bliss ingest WS --copy FILE...`): argparse leaves such files unrecognized, they are appended here."""
+    args, extra = parser.parse_known_args(argv)
+    files = {"ingest": "files", "register": "scans"}.get(getattr(args, "command", None))
+    if extra and files and not any(e.startswith("-") for e in extra):
+        setattr(args, files, [*(getattr(args, files) or []), *extra])
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse_args(build_parser(), argv)
     from bliss_core.errors import BlissError
 
     try:

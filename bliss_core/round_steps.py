@@ -24,6 +24,7 @@ from bliss_core.plan import RoundPlan, plan_round
 from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
                                     sha256_arrays, utc_now, write_json)
 from bliss_core.selection import usable_pairs
+from bliss_core.workspace_repair import snapshot_round
 
 __all__ = ["check_plan", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
            "start_round"]
@@ -215,10 +216,6 @@ def _replace_round_rows(path: Path, schema, number: int, rows: list[dict]) -> No
         tables.write_table(schema, merge_round_rows(tables.read_table(path, schema), schema, number, rows), path)
 
 
-EVAL_SUMMARY = ("v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm")
-"""Columns of the `rounds` table that are means of the same columns of the round's `evaluations`."""
-
-
 def _mean_or_none(values) -> float | None:
     values = values.dropna()
     return float(values.mean()) if len(values) else None
@@ -271,7 +268,7 @@ def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], thresho
     evals = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)
     evals = evals[(evals["round"] == number) & (evals["model_version"] == version)]
     evals = evals[evals["scan_id"].isin(plan.get("eval", []))].sort_values("scan_id")
-    figures = {name: _mean_or_none(evals[name]) for name in EVAL_SUMMARY}
+    figures = {name: _mean_or_none(evals[name]) for name in tables.EVAL_SUMMARY}
     row = dict(round=number, n_pca=len(plan["r_pca"]), n_deform=len(plan["r_deform"]),
                n_pending=len(plan["pending"]), threshold_mm=th, n_accepted=len(accepted), **figures,
                seconds_pca=float(timings.get("pca", 0.0)), seconds_deform=float(timings.get("deform", 0.0)),
@@ -281,7 +278,8 @@ def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], thresho
     info = round_info(ws, number)
     info.update(status="complete", completed_at=utc_now(), model_version=version,
                 threshold=threshold_info, n_accepted=len(accepted), n_candidates=len(cands),
-                **figures, n_eval=int(len(evals)))
+                **figures, n_eval=int(len(evals)), seconds={k: float(v) for k, v in timings.items()})
+    snapshot_round(ws, number)  # registrations and scans beside the round's models: `bliss check --repair`
     write_json(paths.info, info)
     log.info(f"round {number} complete: {len(accepted)} of {len(decisions)} scans accepted into the shape space "
              f"(threshold {th:.2f} mm)"

@@ -13,13 +13,19 @@ import numpy as np
 from bliss_core.checks import is_number
 from bliss_core.errors import ConfigError
 
-__all__ = ["Threshold", "accept", "pair_usable", "threshold", "usable_pairs"]
+__all__ = ["Threshold", "accept", "fit_status", "pair_usable", "threshold", "usable_pairs"]
 
 
 def pair_usable(fit_chamfer_mm: float, max_fit_chamfer_mm: float) -> bool:
     """A training pair of f is used only when its fit g(S_X) succeeded (Chamfer within the fit's ceiling,
     `FitConfig.max_fit_chamfer_mm`): a failed fit's X0 dominates the squared vertex loss."""
     return bool(math.isfinite(fit_chamfer_mm) and fit_chamfer_mm <= max_fit_chamfer_mm)
+
+
+def fit_status(fit_chamfer_mm: float, max_fit_chamfer_mm: float) -> str:
+    """'ok', or 'fit_failed' when the projection g(S) did not fit the scan (its Chamfer is not finite or above
+    the fit's ceiling `FitConfig.max_fit_chamfer_mm`): such a registration is never accepted by a round."""
+    return "ok" if pair_usable(float(fit_chamfer_mm), max_fit_chamfer_mm) else "fit_failed"
 
 
 def usable_pairs(pairs: Sequence[Mapping], max_fit_chamfer_mm: float) -> tuple[list[Mapping], list[str]]:

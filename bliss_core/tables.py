@@ -138,12 +138,16 @@ EVALUATIONS = _schema(
 )
 """Per-round evaluation of the eval split against its ground truth (rows of `bliss_core.register.evaluate_registration`)."""
 
+EVAL_SUMMARY = ("v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm")
+"""Columns of the `rounds` table that are means of the same columns of the round's `evaluations`."""
+
 REGISTER_OUTPUT = _schema(
     "registrations_out",
     _field("scan", pa.string(), doc="the scan file as given"),
     _field("stem", pa.string(), doc="output name: DIR/<stem>.canonical.ply, DIR/<stem>.posed.ply"),
     _field("sha256", pa.string(), doc="'' when the file could not be read"),
-    _field("status", pa.string(), doc="'ok' or 'failed'"),
+    _field("status", pa.string(), doc="'ok', 'fit_failed' (registered, but the fit failed: not to be used) or "
+                                      "'failed' (not registered)"),
     _field("reason", pa.string(), doc="failure code ('' when ok), e.g. unreadable, implausible_size"),
     _field("message", pa.string()),
     _field("chamfer_mm", pa.float64(), doc="posed registration vs scan (NaN when failed)"),
@@ -174,6 +178,33 @@ RENAMED_COLUMNS = {"v2v_njf_cm": "v2v_cm", "v2p_njf_cm": "v2p_cm", "v2v_deformer
                    "v2p_deformer_cm": "v2p_cm"}
 """Columns of older versions (old name -> name now), renamed when a table is read. Before the final fit, the
 registration was the deformer's X', so its figures are the registration's."""
+
+
+RECOVERY: dict[str, tuple[str, bool, str]] = {
+    "scans": ("one row per file brought in (id, sha256, units, up axis, split, status)", True,
+              "rebuilt from the files in scans/ and quarantine/ (split, units and up axis from the latest round's "
+              "snapshot rounds/NNN/scans.parquet or the ground truth)"),
+    "registrations": ("the manual registrations and those the rounds accepted", False,
+                      "NOT recomputable: restored from the latest round's snapshot rounds/NNN/registrations.parquet, "
+                      "the accepted candidates of later rounds and, for manual rows, the ground truth in truth/"),
+    "scores": ("every round's Chamfer score and decision per scan", True,
+               "recomputed from the rounds' candidate files rounds/NNN/candidates/"),
+    "candidates": ("every round's registration of each pending scan", True,
+                   "rebuilt from the rounds' candidate files rounds/NNN/candidates/"),
+    "rounds": ("one row of figures per completed round", True, "rebuilt from rounds/NNN/round.json"),
+    "evaluations": ("held-out errors per scan and round", True, "recomputed by `bliss evaluate WORKSPACE`"),
+}
+"""Per table: (what it holds, whether it can be recomputed from the files on disk, how `bliss check --repair`
+brings it back). Error messages name it, so that nobody deletes a table that cannot be recomputed."""
+
+
+def recovery_hint(name: str, path: Path) -> str:
+    """What a damaged table file held and what to do: `bliss check` (never a bare 'delete it')."""
+    what, _, how = RECOVERY.get(name, ("", True, ""))
+    root = Path(path).parent.parent
+    return (f"it holds {what}; {how}. Run `bliss check {root} --repair`: it keeps the damaged file beside the "
+            "table and rebuilds what the workspace's files allow, reporting what it could not; do not delete it"
+            if what else "restore it from a backup")
 
 
 def schema_for(name_or_schema: str | pa.Schema) -> pa.Schema:
@@ -289,14 +320,15 @@ def _write_atomic(table: pa.Table, path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def atomic_open(path):
+def atomic_open(path, mode: int = 0o644):
     """Open a temporary file beside `path` for binary writing; on success fsync it and
-    `os.replace` it over `path`, on error remove it. Readers never see a partial file."""
+    `os.replace` it over `path` (with permission bits `mode`), on error remove it. Readers never see a
+    partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, 0o644)  # mkstemp makes 0600 files
+        os.fchmod(fd, mode)  # mkstemp makes 0600 files
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
@@ -333,7 +365,7 @@ def read_arrow(path, name_or_schema: str | pa.Schema) -> pa.Table:
     except (pa.ArrowException, OSError) as exc:
         raise WorkspaceError(
             f"cannot read table {table_name(schema)!r} from {path}: {exc}; "
-            "restore it from a backup or delete it to recompute"
+            + recovery_hint(table_name(schema), path)
         ) from None
     table = _renamed(table, schema)
     for name in [n for n in schema.names if n not in table.schema.names and schema.field(n).nullable]:
@@ -341,13 +373,14 @@ def read_arrow(path, name_or_schema: str | pa.Schema) -> pa.Table:
     missing = [n for n in schema.names if n not in table.schema.names]  # columns added since: null above
     if missing:
         raise WorkspaceError(
-            f"table file {path} lacks column(s) {missing} of table {table_name(schema)!r}; "
-            "it was written by another version: delete it to recompute"
+            f"table file {path} lacks column(s) {missing} of table {table_name(schema)!r} (written by another "
+            "version?); " + recovery_hint(table_name(schema), path)
         )
     try:
         return table.select(schema.names).cast(schema)
     except (pa.ArrowException, ValueError) as exc:
-        raise WorkspaceError(f"table file {path} does not match table {table_name(schema)!r}: {exc}") from None
+        raise WorkspaceError(f"table file {path} does not match table {table_name(schema)!r}: {exc}; "
+                             + recovery_hint(table_name(schema), path)) from None
 
 
 def _renamed(table: pa.Table, schema: pa.Schema) -> pa.Table:

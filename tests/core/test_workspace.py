@@ -316,3 +316,85 @@ def test_reingest_quarantined_with_better_options(ws, tmp_path):
 
 def z_up_to_y_up(points):
     return np.stack([points[:, 0], points[:, 2], -points[:, 1]], axis=1)
+
+
+# ---------------------------------------------------------------- permissions and links (issue 16, item 6)
+
+
+@pytest.mark.parametrize("move", [False, True])
+def test_ingest_keeps_the_source_permissions(ws, tmp_path, move):
+    private = write_point_cloud_ply(tmp_path / "private.ply", body_points(seed=1))
+    os.chmod(private, 0o600)
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"garbage")
+    os.chmod(bad, 0o600)
+    recs = ingest_files(ws, [private, bad], move=move)
+    assert [r["status"] for r in recs] == ["ok", "quarantined"]
+    assert (ws.scans_dir / "private.ply").stat().st_mode & 0o777 == 0o600  # not widened to 0644
+    assert (ws.quarantine_dir / "bad.ply").stat().st_mode & 0o777 == 0o600
+
+
+@pytest.mark.parametrize("move", [False, True])
+def test_a_symlink_out_of_the_source_folder_is_refused(ws, tmp_path, move):
+    outside = write_point_cloud_ply(tmp_path / "elsewhere" / "secret.ply", body_points(seed=2))
+    os.chmod(outside, 0o600)
+    src = tmp_path / "upload"
+    src.mkdir()
+    (src / "link.ply").symlink_to(outside)
+    (src / "etc.xyz").symlink_to("/etc/hostname")
+    recs = ingest_files(ws, [src / "link.ply", src / "etc.xyz"], move=move)
+    assert [(r["status"], r["reason"]) for r in recs] == [("skipped", "symlink")] * 2
+    assert "outside its folder" in recs[0]["message"] and str(outside) in recs[0]["message"]
+    assert not any(ws.scans_dir.iterdir()) and not any(ws.quarantine_dir.iterdir())  # nothing copied or moved
+    assert (src / "link.ply").is_symlink() and outside.exists()
+    assert tables.read_table(ws.table_path("scans"), "scans").empty
+
+
+def test_a_symlink_within_its_folder_stores_the_file_not_the_link(ws, tmp_path):
+    real = write_point_cloud_ply(tmp_path / "real.ply", body_points(seed=3))
+    (tmp_path / "alias.ply").symlink_to("real.ply")
+    (rec,) = ingest_files(ws, [tmp_path / "alias.ply"])
+    assert rec["status"] == "ok"
+    stored = ws.scans_dir / "alias.ply"
+    assert not stored.is_symlink() and digest(stored) == digest(real)
+    assert real.exists() and not (tmp_path / "alias.ply").exists()  # the link went, its target stays
+
+
+# ---------------------------------------------------------------- one person standing (issue 16, item 4)
+
+
+def _sphere(n=20000, seed=0):
+    d = np.random.default_rng(seed).normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True) * 0.85 + [0, 0, 0.85]
+
+
+def _box(size=(0.6, 0.4, 1.7), n=20000, seed=0):
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-1, 1, (n, 3))
+    face = rng.integers(0, 3, n)
+    q[np.arange(n), face] = np.sign(q[np.arange(n), face])  # on the box's surface
+    return q * np.array(size) / 2 + [0, 0, size[2] / 2]
+
+
+def _upside_down(points):
+    out = points.copy()
+    out[:, 2], out[:, 1] = out[:, 2].max() - out[:, 2], -out[:, 1]  # 180 degrees about x
+    return out
+
+
+def test_ingest_refuses_what_is_not_one_standing_person(ws, tmp_path):
+    files = {
+        "person.ply": (body_points(seed=1), ("ok", "")),
+        "sphere.ply": (_sphere(), ("quarantined", "not_a_body")),
+        "box.ply": (_box(), ("quarantined", "not_a_body")),
+        "column.ply": (_box((0.3, 0.25, 1.7)), ("quarantined", "not_a_body")),
+        "two.ply": (np.concatenate([body_points(seed=2), body_points(seed=3) + [0.6, 0, 0]]),
+                    ("quarantined", "not_a_body")),
+        "upside.ply": (_upside_down(body_points(seed=4)), ("quarantined", "upside_down")),
+    }
+    paths = [write_point_cloud_ply(tmp_path / name, pts) for name, (pts, _) in files.items()]
+    recs = ingest_files(ws, paths)
+    assert {Path(r["source"]).name: (r["status"], r["reason"]) for r in recs} == {n: e for n, (_, e) in files.items()}
+    upside = next(r for r in recs if r["reason"] == "upside_down")
+    assert "turn it over" in upside["message"] and "upside.ply" in upside["message"]
+    assert "upside_down" in (ws.quarantine_dir / "upside.ply.reason.txt").read_text()

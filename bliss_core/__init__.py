@@ -8,13 +8,14 @@ Modules, one concept each:
   person?), `workspace` (the folder contract and ingest), `locks` (one process per kind of work on a workspace),
   `workspace_check` and `workspace_repair` (`bliss check`: the tables against the files, and their rebuilds),
   `tables` (every Parquet schema, atomic writes);
-- the method: `chamfer` and `metrics`, `shape_space` (PCA), `fit` (the projection g(S)), `poisson` (the Poisson
-  system), the NJF deformation network f (`njf_config` its settings, `njf_inputs` its per-face features,
+- the method: `chamfer` and `metrics` (v2v centred / raw / posed, the error along and across the surface, body
+  regions), `shape_space` (PCA), `fit` (the projection g(S)), `final_fit` (pose, betas and smooth offsets fitted
+  to the scan after the deformer), `poisson` (the Poisson system), the NJF deformation network f (`njf_config` its settings, `njf_inputs` its per-face features,
   `pose_correction`, `njf_network`, `njf` training and inference, `njf_checkpoint`), `baselines` (non-rigid
   baselines), `peers` (trimesh's non-rigid ICP, for comparison), `diversity` (Table 4);
 - one round (paper Algorithm 1): `config` (BlissConfig, the data root), `plan` (the round's sets), `deformers`
   (the Deformer protocol: none, njf, displacement, edge), `models` (a round's model, its version, the model
-  cache), `register` (the per-scan path g -> deformer -> pose, and the score), `selection` (threshold,
+  cache), `register` (the per-scan path g -> deformer -> final fit -> pose, and the score), `selection` (threshold,
   acceptance, usable pairs), `round_store` (a round's files and their I/O), `round_steps` and `scan_steps` (the
   steps on a workspace), `round_clock` (a round's seconds over its attempts), `round` (`run_round`: Algorithm 1
   in plain Python);

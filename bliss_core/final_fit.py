@@ -55,7 +55,7 @@ class FinalFitConfig:
     enabled: bool = True
     """False: the registration is the deformer's X' as it is (rounds written before this stage existed)."""
     alternations: int = 3
-    """Offset solves, each after a pose step (a last pose step follows the last solve)."""
+    """Offset steps, each after a pose step (a last pose step follows the last offset step)."""
     pose_iterations: int = 2
     """Levenberg-Marquardt iterations of each pose step."""
     offset_iterations: int = 4

@@ -58,8 +58,8 @@ class TestBlissConfig:
         assert BlissConfig.recorded(dict(old, deformer="edge")).digest() == "46aed390207a5e34"
         assert BlissConfig.recorded(dict(old, k=8, deformer="none")).digest() == "350b254bf6143614"
         assert not BlissConfig.recorded(old).final_fit.enabled
-        assert BlissConfig().digest() == "2c77a5227c1269ef"
-        assert BlissConfig(deformer="none").digest() == "7a96f2ddf2685b43"
+        assert BlissConfig().digest() == "ce9a0b1516733681"
+        assert BlissConfig(deformer="none").digest() == "dddc065b5f5ab9c8"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

@@ -1,7 +1,7 @@
 """Error decomposition of the per-scan path, stage by stage, against the synthetic ground truth (one thread).
 
     .venv/bin/python -m benchmarks.bm_decompose [--workspace data/demo] [--scans N] [--no-oracles]
-                                                [--final NAME=VALUE ...] [--json OUT]
+                                                [--final-from g,f] [--final NAME=VALUE ...] [--json OUT]
 
 Round 1 conditions: the shape space is a PCA (k = 11) of the `registered_pca` manual registrations, f (pose
 correction + network) is trained on the `registered_deform` pairs from g(S) exactly as a round does (cached
@@ -80,12 +80,12 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path):
     return njf_checkpoint.load_checkpoint(path, system), f"trained on {len(samples)} pairs, saved {path.name}"
 
 
-def measure(stage_rows: dict, name: str, canonical, posed, truth, truth_posed, faces, regions):
+def measure(stage_rows: dict, name: str, canonical, posed, truth, scan, truth_posed, faces, regions):
     err = metrics.per_vertex_error_cm(canonical - canonical.mean(0), truth - truth.mean(0))
     normal, tangential = metrics.normal_tangential_cm(canonical, truth, faces)
     stage_rows[name] = dict(
         raw=metrics.v2v_cm(canonical, truth), centred=float(err.mean()), normal=normal, tangential=tangential,
-        posed=metrics.v2v_cm(posed, truth_posed) if posed is not None else np.nan,
+        posed=metrics.posed_v2v_cm(posed, scan, truth_posed) if posed is not None else np.nan,
         regions=[float(err[regions == r].mean()) for r in range(len(metrics.REGIONS))])
 
 
@@ -139,16 +139,16 @@ def main() -> None:
     for scan_id in eval_ids:
         scan, gt = load_scan(ws, scan_id), load_truth(ws.truth_dir / f"{scan_id}.npz")
         truth = gt["canonical_verts"].astype(np.float64)
-        truth_posed = scan.into_pipeline(gt["posed_verts"].astype(np.float64))
+        truth_posed = gt["posed_verts"]  # in the scan file's frame: `metrics.posed_v2v_cm` brings it in
         index = ScanIndex(scan.points)
         st, seconds, scores = {}, {}, {}
         floor = reconstruct(space, project(space, truth))
-        measure(st, "floor", floor, None, truth, truth_posed, template.faces, regions)
+        measure(st, "floor", floor, None, truth, scan, truth_posed, template.faces, regions)
         reg = register_points(round_model, scan.points)
         seconds["g"], seconds["f"] = reg.seconds_fit, reg.seconds_deform
         g_posed = pose_registration(template, reg.x0, reg.fit_pose)
-        measure(st, "g", reg.x0, g_posed, truth, truth_posed, template.faces, regions)
-        measure(st, "f", reg.verts, reg.posed, truth, truth_posed, template.faces, regions)
+        measure(st, "g", reg.x0, g_posed, truth, scan, truth_posed, template.faces, regions)
+        measure(st, "f", reg.verts, reg.posed, truth, scan, truth_posed, template.faces, regions)
         t = time.perf_counter()
         scores["g"] = chamfer(g_posed, index).chamfer_mm
         scores["f"] = chamfer(reg.posed, index).chamfer_mm
@@ -160,14 +160,14 @@ def main() -> None:
             out = final_fit(fit_model, verts, pose, scan.points, final_cfg, solver=solver)
             seconds[name] = out.seconds
             posed = pose_registration(template, out.verts, out.pose)
-            measure(st, name, out.verts, posed, truth, truth_posed, template.faces, regions)
+            measure(st, name, out.verts, posed, truth, scan, truth_posed, template.faces, regions)
             scores[name] = chamfer(posed, index).chamfer_mm
             scores[f"{name} offsets"] = 1000 * float(np.sqrt((out.offsets ** 2).sum(axis=1).mean()))
         if not args.no_oracles:
             pose_only = FinalFitConfig(alternations=0, pose_iterations=8, fit_betas=False)
             for name, shape in (("pose | true shape", truth), ("pose | floor shape", floor)):
                 out = final_fit(fit_model, shape, reg.fit_pose, scan.points, pose_only)
-                measure(st, name, shape, pose_registration(template, shape, out.pose), truth, truth_posed,
+                measure(st, name, shape, pose_registration(template, shape, out.pose), truth, scan, truth_posed,
                         template.faces, regions)
         rows.append(dict(scan_id=scan_id, stages=st, seconds=seconds, scores=scores))
         print(f"  {scan_id}: posed g {st['g']['posed']:.2f} f {st['f']['posed']:.2f} final "

@@ -22,7 +22,7 @@ from benchmarks.common import PROJECT, machine  # noqa: E402
 from bliss_core import tables  # noqa: E402
 from bliss_core.baselines import NonRigidConfig, register_nonrigid  # noqa: E402
 from bliss_core.fit import FitConfig, FitModel, project_scan  # noqa: E402
-from bliss_core.metrics import v2v_cm  # noqa: E402
+from bliss_core.metrics import posed_v2v_cm, v2v_cm  # noqa: E402
 from bliss_core.shape_space import fit_shape_space, project, reconstruct  # noqa: E402
 from bliss_core.synth import load_truth  # noqa: E402
 from bliss_core.template import load_template  # noqa: E402
@@ -54,7 +54,7 @@ def main() -> None:
         scan, gt = load_scan(ws, sid), truth(sid)
         r = project_scan(model, scan.points)
         rows.append(dict(
-            v2v=v2v_cm(r.x0, gt["canonical_verts"]), posed=v2v_cm(r.posed, scan.into_pipeline(gt["posed_verts"])),
+            v2v=v2v_cm(r.x0, gt["canonical_verts"]), posed=posed_v2v_cm(r.posed, scan, gt["posed_verts"]),
             floor=v2v_cm(reconstruct(space, project(space, gt["canonical_verts"].astype(np.float64))),
                          gt["canonical_verts"]),
             chamfer=r.fit_chamfer_mm, seconds=r.seconds, converged=r.converged))

@@ -220,7 +220,7 @@ def main() -> None:
 
 def demo(ws, scans, model, cfg) -> None:
     from bliss_core.fit import project_scan
-    from bliss_core.metrics import v2v_cm
+    from bliss_core.metrics import posed_v2v_cm
     from bliss_core.synth import load_truth
     from bliss_core.workspace import load_scan
 
@@ -232,7 +232,7 @@ def demo(ws, scans, model, cfg) -> None:
         r = project_scan(model, scan.points)
         rows.append(dict(sid=sid, split=split, height=height_of(gt["canonical_verts"]), chamfer=r.fit_chamfer_mm,
                          converged=r.converged, seconds=r.seconds,
-                         posed=v2v_cm(r.posed, scan.into_pipeline(gt["posed_verts"]))))
+                         posed=posed_v2v_cm(r.posed, scan, gt["posed_verts"])))
     print(f"{'scan':11s} {'split':17s} {'height':>6s} {'chamf_mm':>8s} {'conv':>4s} {'posed_cm':>8s}")
     for r in sorted(rows, key=lambda r: -r["chamfer"]):
         if r["chamfer"] > 15.0 or r["posed"] > 3.0:

@@ -108,13 +108,10 @@ def normal_tangential_cm(pred, truth, faces) -> tuple[float, float]:
     pred, truth (V, 3) metres; faces (F, 3) of the truth mesh."""
     p, t = _check_pair(pred, truth)
     f = _check_faces(faces, t.shape[0])
+    from bliss_core.fit import vertex_normals
+
     e = (p - p.mean(axis=0)) - (t - t.mean(axis=0))  # (V, 3)
-    tri = t[f]  # (F, 3, 3)
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (F, 3), area-weighted
-    n = np.zeros_like(t)
-    for corner in range(3):
-        np.add.at(n, f[:, corner], face_n)
-    n /= np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
+    n = vertex_normals(t, f)  # (V, 3) unit, area-weighted
     along = np.einsum("vi,vi->v", e, n)  # (V,)
     return (float(np.abs(along).mean() * _M_TO_CM),
             float(np.linalg.norm(e - along[:, None] * n, axis=1).mean() * _M_TO_CM))

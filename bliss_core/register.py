@@ -6,8 +6,9 @@
 2. f: the round's deformer, X' = f(X0, theta, S) (`deformers`; X' = X0 for PCA only);
 3. the final fit of the registration to the scan (`final_fit`): pose, shape coefficients and smooth canonical
    offsets, so that the posed registration X overlays the scan (X = X' when the config turns it off);
-4. pose: X posed with its pose (LBS, joints regressed from X), in the scan's pipeline frame (a deformer that
-   poses X' itself, the baselines, keeps its posing when there is no final fit);
+4. pose: X posed with its pose (LBS, joints regressed from X), in the scan's pipeline frame; the final fit
+   returns X posed already, and a deformer that poses X' itself (the baselines) keeps its posing when there
+   is no final fit;
 then, by the caller, 5. score: D(S) = two-sided Chamfer of the posed X to the scan (`score_registration`, mm).
 
 `deform_pair` prepares a training pair of f (X0 and the un-posed scan) with the same g.
@@ -73,7 +74,7 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
     verts, pose, posed = deformed.verts, deformed.pose, deformed.posed
     if model.offset_solver is not None:  # 3. the final fit
         refined = final_fit(model.fit_model, verts, pose, points, model.config.final_fit, model.offset_solver)
-        verts, pose, posed = refined.verts, refined.pose, None
+        verts, pose, posed = refined.verts, refined.pose, refined.posed
     if posed is None:  # 4. pose
         posed = pose_registration(model.template, verts, pose)
     return ScanRegistration(betas=np.asarray(fit.betas), pose=pose, fit_pose=fit_pose, x0=np.asarray(fit.x0),

@@ -9,8 +9,10 @@ Modules, one concept each:
   `workspace_check` and `workspace_repair` (`bliss check`: the tables against the files, and their rebuilds),
   `tables` (every Parquet schema, atomic writes);
 - the method: `chamfer` and `metrics` (v2v centred / raw / posed, the error along and across the surface, body
-  regions), `shape_space` (PCA), `fit` (the projection g(S)), `final_fit` (pose, betas and smooth offsets fitted
-  to the scan after the deformer), `poisson` (the Poisson system), the NJF deformation network f (`njf_config` its settings, `njf_inputs` its per-face features,
+  regions), `shape_space` (PCA), `fit` (the projection g(S); `fit_config` its settings, `fit_model` the posed body
+  model it fits, `fit_energy` its energy and normal equations, `fit_start` its facing candidates and searched
+  start), `final_fit` (pose, betas and smooth offsets fitted to the scan after the deformer), `poisson` (the Poisson
+  system), the NJF deformation network f (`njf_config` its settings, `njf_inputs` its per-face features,
   `pose_correction`, `njf_network`, `njf` training and inference, `njf_checkpoint`), `baselines` (non-rigid
   baselines), `peers` (trimesh's non-rigid ICP, for comparison), `diversity` (Table 4);
 - one round (paper Algorithm 1): `config` (BlissConfig, the data root), `plan` (the round's sets), `deformers`

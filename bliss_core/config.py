@@ -18,7 +18,7 @@ from typing import Any, Mapping
 from bliss_core.checks import is_int, is_number
 from bliss_core.errors import ConfigError
 from bliss_core.final_fit import FinalFitConfig
-from bliss_core.fit import FitConfig
+from bliss_core.fit_config import FitConfig
 from bliss_core.njf_config import NJFConfig
 
 __all__ = ["BlissConfig", "DEFORMERS", "RUN_CONTROL_FIELDS", "TASK_RUNNERS", "data_root"]

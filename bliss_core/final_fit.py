@@ -8,7 +8,7 @@ after f changed the shape. This stage refines them, in the SMPL+D / coregistrati
 with B beta the whitened shape components of the round's space (shape freedom while the pose is fitted) and
 D (V, 3) free per-vertex offsets in the canonical pose. It alternates:
 
-1. pose step: a few Levenberg-Marquardt iterations of g's energy (`fit` module doc: robust two-way
+1. pose step: a few Levenberg-Marquardt iterations of g's energy (`fit_energy` module doc: robust two-way
    point-to-plane terms, holes carry no penalty, outliers down-weighted; g's priors at their fine-stage
    strength) over theta and beta, D fixed (`fit._iterate`);
 2. offset step, theta fixed and the bones' transforms frozen (so a canonical offset D_v moves its posed vertex
@@ -41,7 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
-from bliss_core import fit, poisson
+from bliss_core import fit, fit_energy, fit_model, poisson
 from bliss_core.errors import ConfigError
 from bliss_core.shape_space import ShapeSpace
 
@@ -125,12 +125,12 @@ def _at_shape(model: fit.FitModel, verts: np.ndarray, shape_free: bool) -> fit.F
     return m
 
 
-def _state_of(model: fit.FitModel, pose: np.ndarray, betas: np.ndarray) -> fit._State:
+def _state_of(model: fit.FitModel, pose: np.ndarray, betas: np.ndarray) -> fit_model._State:
     aa = np.asarray(pose, np.float64)[:-3].reshape(-1, 3)[model.bones]
-    return fit._State(Rotation.from_rotvec(aa).as_matrix(), np.array(pose[-3:], np.float64), betas.copy())
+    return fit_model._State(Rotation.from_rotvec(aa).as_matrix(), np.array(pose[-3:], np.float64), betas.copy())
 
 
-def _pose_of(model: fit.FitModel, state: fit._State) -> np.ndarray:
+def _pose_of(model: fit.FitModel, state: fit_model._State) -> np.ndarray:
     pose = np.zeros(model.template.n_joints * 3 + 3)
     pose[:-3].reshape(-1, 3)[model.bones] = Rotation.from_matrix(state.rot).as_rotvec()
     pose[-3:] = state.transl
@@ -158,7 +158,7 @@ class OffsetSolver:
         return self._factor.solve(delta)
 
 
-def _offset_targets(posed: np.ndarray, normals: np.ndarray, blended: np.ndarray, match: "fit._Match",
+def _offset_targets(posed: np.ndarray, normals: np.ndarray, blended: np.ndarray, match: "fit_energy._Match",
                     scan: np.ndarray, offsets: np.ndarray, cfg: FinalFitConfig,
                     fit_cfg: fit.FitConfig) -> np.ndarray:
     """Delta (V, 3): per-vertex offsets that put each vertex on the scan's tangent plane (module doc, step 2).
@@ -178,7 +178,8 @@ def _offset_targets(posed: np.ndarray, normals: np.ndarray, blended: np.ndarray,
     nn = match.scan_nn
     vert = np.concatenate([near, nn])
     w = np.concatenate([np.full(len(near), 1.0 / max(len(near), 1)),
-                        fit._geman_mcclure_weights(match.scan_dist, fit_cfg.robust_scale * cfg.radius) / len(scan)])
+                        fit_energy._geman_mcclure_weights(match.scan_dist, fit_cfg.robust_scale * cfg.radius)
+                        / len(scan)])
     target = np.concatenate([match.model_target[near], scan])
     delta = -np.einsum("ni,ni->n", normals[vert], posed[vert] - target)  # (R,) signed distance to the plane
     weight = np.bincount(vert, w, n_verts)  # (V,)
@@ -208,7 +209,7 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
         solver = OffsetSolver(model.faces, len(base), cfg)
     rng = np.random.default_rng(cfg.seed)
     subset = scan[rng.choice(len(scan), min(cfg.points, len(scan)), replace=False)]
-    stage = fit._Stage(subset, scan, KDTree(scan))
+    stage = fit_energy._Stage(subset, scan, KDTree(scan))
     offsets = np.zeros_like(base)
     m = _at_shape(model, base, cfg.fit_betas)
     state = _state_of(model, pose, np.zeros(model.space.n_components))
@@ -220,13 +221,13 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
         # offsets at the current pose, the betas folded into the shape they act on; the bones' transforms stay
         # as they are (joints included), so a canonical offset D_v moves its posed vertex by exactly B_v D_v
         shaped = base + m.basis @ state.betas
-        posed = fit._evaluate(_at_shape(model, shaped + offsets, False), state)
+        posed = fit_model._evaluate(_at_shape(model, shaped + offsets, False), state)
         blended = np.einsum("vg,gij->vij", m.weights, posed.glob_r)  # (V, 3, 3) B_v
         fixed = posed.verts - np.einsum("vij,vj->vi", blended, shaped + offsets)  # (V, 3) the rest of LBS
         for _ in range(cfg.offset_iterations):
             verts_posed = np.einsum("vij,vj->vi", blended, shaped + offsets) + fixed
-            normals = fit.vertex_normals(verts_posed, model.faces, model.vertex_faces)
-            match = fit._match(verts_posed, stage)
+            normals = fit_model.vertex_normals(verts_posed, model.faces, model.vertex_faces)
+            match = fit_energy._match(verts_posed, stage)
             for solve in range(cfg.solves_per_match):
                 if solve:  # the same correspondences, the vertices where the last solve put them
                     verts_posed = np.einsum("vij,vj->vi", blended, shaped + offsets) + fixed
@@ -235,6 +236,6 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
                 offsets = offsets + cfg.relaxation * (solved - offsets)
         m = _at_shape(model, base + offsets, cfg.fit_betas)
     final = base + offsets + m.basis @ state.betas
-    posed = fit._evaluate(_at_shape(model, final, False), state).verts
+    posed = fit_model._evaluate(_at_shape(model, final, False), state).verts
     return FinalFitResult(verts=final, pose=_pose_of(model, state), posed=posed, offsets=offsets,
                           betas=state.betas.copy(), seconds=time.perf_counter() - t0)

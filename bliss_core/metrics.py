@@ -108,7 +108,7 @@ def normal_tangential_cm(pred, truth, faces) -> tuple[float, float]:
     pred, truth (V, 3) metres; faces (F, 3) of the truth mesh."""
     p, t = _check_pair(pred, truth)
     f = _check_faces(faces, t.shape[0])
-    from bliss_core.fit import vertex_normals
+    from bliss_core.fit_model import vertex_normals
 
     e = (p - p.mean(axis=0)) - (t - t.mean(axis=0))  # (V, 3)
     n = vertex_normals(t, f)  # (V, 3) unit, area-weighted

@@ -24,7 +24,7 @@ from bliss_core.baselines import (
 )
 from bliss_core.chamfer import ScanIndex, chamfer
 from bliss_core.errors import ConfigError, ScanError, TemplateError
-from bliss_core.fit import vertex_normals
+from bliss_core.fit_model import vertex_normals
 
 # ---- input builders (reusable by a benchmark) -----------------------------------------------------------------
 

@@ -9,7 +9,8 @@ import scipy.sparse as sp
 from bliss_core import skinning
 from bliss_core.errors import ConfigError
 from bliss_core.final_fit import FinalFitConfig, OffsetSolver, final_fit, uniform_laplacian
-from bliss_core.fit import FIT_BONES, FitModel, vertex_normals
+from bliss_core.fit import FitModel
+from bliss_core.fit_model import FIT_BONES, vertex_normals
 from bliss_core.metrics import v2v_centred_cm, v2v_cm
 from bliss_core.scanner import ScannerConfig, scan_mesh
 from bliss_core.shape_space import fit_shape_space, reconstruct

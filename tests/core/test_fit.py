@@ -7,7 +7,9 @@ import pytest
 
 from bliss_core import skinning
 from bliss_core.errors import ScanError, TemplateError
-from bliss_core.fit import FIT_BONES, FitConfig, FitModel, facing_candidates, project_scan
+from bliss_core.fit import FitConfig, FitModel, project_scan
+from bliss_core.fit_model import FIT_BONES
+from bliss_core.fit_start import facing_candidates
 from bliss_core.metrics import v2v_cm
 from bliss_core.scanner import scan_mesh
 from bliss_core.scanner_config import ScannerConfig

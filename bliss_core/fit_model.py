@@ -1,0 +1,192 @@
+"""The body model that g fits (`FitModel`), its state, its evaluation and the parameter update.
+
+The model: X0(beta) = mean + sum_k beta_k sigma_k c_k (whitened betas), posed by LBS with the template's
+skeleton. Only the bones that matter for an A-posed scan are optimized (`FIT_BONES`); every other bone keeps
+a zero local rotation, so it moves rigidly with its nearest optimized ancestor, and its skinning weight is
+summed into that ancestor's group: skinning becomes a (V x G) weight matrix over G = 20 groups.
+
+A state (`_State`) holds the G bones' local rotations, the root translation and the betas; `_evaluate` poses it.
+Parameter updates of a bone are rotations delta (axis-angle, world axes) about its current posed joint,
+applied to its whole subtree (`_apply_step`): d v / d delta_b = -[u_b]_x with
+u_b = sum_{g in subtree(b)} w_g(v) (A_g v - p_b) (the Jacobian rows of `fit_energy`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from bliss_core.errors import TemplateError
+from bliss_core.fit_config import FitConfig
+from bliss_core.shape_space import ShapeSpace
+from bliss_core.template import Template
+
+FIT_BONES = (
+    "root", "spine05", "spine03", "spine01", "neck01", "head", "clavicle.L", "clavicle.R",
+    "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R", "wrist.L", "wrist.R",
+    "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R",
+)
+
+
+@dataclass
+class FitModel:
+    """Everything about (template, shape space) that the fit needs, precomputed once per round."""
+
+    template: Template
+    space: ShapeSpace
+    config: FitConfig = field(default_factory=FitConfig)
+
+    def __post_init__(self):
+        t, s = self.template, self.space
+        if s.mean.shape != (t.n_verts, 3):
+            raise TemplateError(f"shape space has {s.mean.shape[0]} vertices, template {t.name!r} has {t.n_verts}: "
+                                "they must share the template's topology")
+        names = list(t.bone_names)
+        self.bones = np.array([names.index(b) for b in FIT_BONES])
+        # group of each of the J bones: its nearest optimized ancestor (or itself)
+        is_fit = {int(b): g for g, b in enumerate(self.bones)}
+        group = np.empty(t.n_joints, dtype=np.int64)
+        for j in range(t.n_joints):
+            a = j
+            while a not in is_fit:
+                a = int(t.parents[a])
+            group[j] = is_fit[a]
+        self.parent = np.array([-1] + [int(group[t.parents[b]]) for b in self.bones[1:]])
+        n_groups = len(self.bones)
+        self.weights = np.zeros((t.n_verts, n_groups))
+        for j in range(t.n_joints):
+            self.weights[:, group[j]] += t.weights[:, j]
+        # in_subtree[b, g]: group g moves with bone b
+        self.in_subtree = np.eye(n_groups, dtype=bool)
+        for g in range(n_groups):
+            a = self.parent[g]
+            while a >= 0:
+                self.in_subtree[a, g] = True
+                a = self.parent[a]
+        # shape: X0 = mean + basis @ betas, joints likewise (the regressor is linear)
+        k = s.n_components
+        self.basis = (s.components * s.stddev[:, None]).T.reshape(t.n_verts, 3, k)  # (V, 3, K)
+        regressor = t.joint_regressor[self.bones]
+        self.joint_mean = np.asarray(regressor @ s.mean)  # (G, 3)
+        self.joint_basis = np.stack([regressor @ self.basis[:, :, i] for i in range(k)], axis=-1)  # (G, 3, K)
+        a_pose = t.a_pose[: t.n_joints * 3].reshape(t.n_joints, 3)[self.bones]
+        self.a_pose_rot = Rotation.from_rotvec(a_pose).as_matrix()  # (G, 3, 3)
+        self.a_pose_aa = a_pose
+        self.is_trunk = np.array([b.startswith(("spine", "neck", "head", "clavicle")) for b in FIT_BONES])
+        self.faces = t.faces
+        self.vertex_faces = incidence(t.faces, t.n_verts)
+
+
+# ---- model evaluation --------------------------------------------------------------------------------------
+
+
+def _chain(m: FitModel, rot: np.ndarray, joints: np.ndarray, transl: np.ndarray):
+    """Global rotations (G,3,3) and translations (G,3) of the optimized bones (see `skinning`)."""
+    glob_r = np.empty_like(rot)
+    glob_t = np.empty((len(rot), 3))
+    for g in range(len(rot)):
+        local_t = joints[g] - rot[g] @ joints[g]
+        p = m.parent[g]
+        if p < 0:
+            glob_r[g], glob_t[g] = rot[g], local_t + transl
+        else:
+            glob_r[g] = glob_r[p] @ rot[g]
+            glob_t[g] = glob_r[p] @ local_t + glob_t[p]
+    return glob_r, glob_t
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray, vertex_faces=None) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3); `vertex_faces` (V x F incidence, sparse) speeds it up."""
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    if vertex_faces is None:
+        vertex_faces = incidence(faces, len(verts))
+    n = vertex_faces @ fn
+    return n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
+
+
+def incidence(faces: np.ndarray, n_verts: int):
+    """Sparse (V, F) matrix with a 1 where vertex v is a corner of face f."""
+    import scipy.sparse as sp
+
+    cols = np.repeat(np.arange(len(faces)), 3)
+    return sp.csr_matrix((np.ones(faces.size), (faces.ravel(), cols)), shape=(n_verts, len(faces)))
+
+
+@dataclass
+class _State:
+    rot: np.ndarray  # (G, 3, 3) local rotations of the optimized bones
+    transl: np.ndarray  # (3,)
+    betas: np.ndarray  # (K,)
+
+    def copy(self) -> "_State":
+        return _State(self.rot.copy(), self.transl.copy(), self.betas.copy())
+
+
+@dataclass
+class _Posed:
+    verts: np.ndarray  # (V, 3)
+    weighted: np.ndarray  # (G, V, 3) w_g(v) A_g v: the posed vertices are its sum over groups
+    glob_r: np.ndarray
+    glob_t: np.ndarray
+    joints_posed: np.ndarray  # (G, 3)
+    joints: np.ndarray  # (G, 3) canonical
+    normals: np.ndarray
+
+
+def _evaluate(m: FitModel, s: _State) -> _Posed:
+    x0 = m.space.mean + m.basis @ s.betas
+    joints = m.joint_mean + m.joint_basis @ s.betas
+    glob_r, glob_t = _chain(m, s.rot, joints, s.transl)
+    # weighted[g, v] = w_g(v) (R_g x0_v + t_g)
+    weighted = m.weights.T[..., None] * (x0 @ glob_r.transpose(0, 2, 1) + glob_t[:, None])
+    verts = weighted.sum(0)
+    joints_posed = np.einsum("gij,gj->gi", glob_r, joints) + glob_t
+    return _Posed(verts, weighted, glob_r, glob_t, joints_posed, joints,
+                  vertex_normals(verts, m.faces, m.vertex_faces))
+
+
+def _posed_subset(m: FitModel, s: _State, index: np.ndarray) -> np.ndarray:
+    """Posed positions of the model vertices `index` (no normals: a cheap `_evaluate` for scoring)."""
+    x0 = m.space.mean[index] + m.basis[index] @ s.betas
+    glob_r, glob_t = _chain(m, s.rot, m.joint_mean + m.joint_basis @ s.betas, s.transl)
+    return np.einsum("vg,gvi->vi", m.weights[index], x0 @ glob_r.transpose(0, 2, 1) + glob_t[:, None])
+
+
+# ---- derivatives and the parameter update ------------------------------------------------------------------
+
+
+def _translation_shape_derivative(m: FitModel, posed: _Posed) -> np.ndarray:
+    """d t_g / d beta (G, 3, K): t_g = t + sum_{c on the path to g} (R_parent(c) - R_c) j_c, joints linear in beta."""
+    return _translation_shape_derivative_of(m, posed.glob_r)
+
+
+def _translation_shape_derivative_of(m: FitModel, glob_r: np.ndarray) -> np.ndarray:
+    n_groups = len(m.bones)
+    eye = np.eye(3)
+    contrib = np.empty((n_groups, 3, m.joint_basis.shape[-1]))
+    for c in range(n_groups):
+        parent_r = eye if m.parent[c] < 0 else glob_r[m.parent[c]]
+        contrib[c] = (parent_r - glob_r[c]) @ m.joint_basis[c]
+    # sum over ancestors-or-self of g
+    return np.einsum("cg,cik->gik", m.in_subtree.astype(float), contrib)
+
+
+def _rotation_log(r: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(r).as_rotvec()
+
+
+def _apply_step(m: FitModel, s: _State, posed: _Posed, step: np.ndarray) -> _State:
+    """New state after translation and world-axis rotation increments about the posed joints."""
+    n_groups = len(m.bones)
+    out = s.copy()
+    out.transl = s.transl + step[:3]
+    deltas = Rotation.from_rotvec(step[3:3 + 3 * n_groups].reshape(n_groups, 3)).as_matrix()
+    for b in range(n_groups):
+        parent_r = np.eye(3) if m.parent[b] < 0 else posed.glob_r[m.parent[b]]
+        # R_b <- G_parent^T R(delta) G_parent R_b: a world rotation about the posed joint (see module doc)
+        out.rot[b] = parent_r.T @ deltas[b] @ parent_r @ s.rot[b]
+    # a root rotation about the posed root joint p0 = t + j0 keeps t unchanged (the joint is the pivot)
+    out.betas = s.betas + step[3 + 3 * n_groups:]
+    return out

@@ -83,7 +83,8 @@ def cmd_synth(args) -> int:
 
 
 def cmd_ingest(args) -> int:
-    from bliss_core.workspace import Workspace, inbox_files, ingest_files
+    from bliss_core.ingest import ingest_files
+    from bliss_core.workspace import Workspace, inbox_files
 
     ws = Workspace.open(args.workspace)
     files = args.files or inbox_files(ws)

@@ -3,9 +3,10 @@
 Modules, one concept each:
 - body model: `template` (the template, skeleton, skinning, joint regressor), `template_build` (anny-7k from
   Anny), `anny_body` (the only module that imports anny), `skinning` (forward kinematics, LBS, inverse LBS);
-- data: `scanner` (the virtual 4-tower body scanner; `scanner_config` its settings), `synth` (synthetic collections), `scan_io` (reading and
-  validating scans), `subsample` (the bounded point subset registration uses), `plausibility` (one standing
-  person?), `workspace` (the folder contract and ingest), `locks` (one process per kind of work on a workspace),
+- data: `scanner` (the virtual 4-tower body scanner; `scanner_config` its settings), `synth` (synthetic
+  collections), `scan_io` (reading and validating scans), `subsample` (the bounded point subset registration uses),
+  `plausibility` (one standing person?), `workspace` (the folder contract, the inbox, the stored scans), `ingest`
+  (scan files validated into a workspace, scan ids), `locks` (one process per kind of work on a workspace),
   `workspace_check` and `workspace_repair` (`bliss check`: the tables against the files, and their rebuilds),
   `tables` (every Parquet schema, atomic writes);
 - the method: `chamfer` and `metrics` (v2v centred / raw / posed, the error along and across the surface, body

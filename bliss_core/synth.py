@@ -209,7 +209,8 @@ def synthesize_collection(root: Path, template: Template, preset_name: str, seed
     from bliss_core import tables
     from bliss_core.scan_io import write_point_cloud_ply
     from bliss_core.report import render_scans_png
-    from bliss_core.workspace import Workspace, ingest_files
+    from bliss_core.ingest import ingest_files
+    from bliss_core.workspace import Workspace
 
     sizes = preset(preset_name)
     ws = Workspace.create(root)

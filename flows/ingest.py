@@ -3,7 +3,7 @@
 One run:
 1. takes every complete inbox file (no `.part`/`.tmp`/... suffix, and unmodified for `settle_seconds`;
    files still being written stay for the next run), validates it with the ingest rules of
-   bliss_core.workspace, moves it atomically into scans/ (or quarantine/ with a `.reason.txt`) and records it
+   bliss_core.ingest, moves it atomically into scans/ (or quarantine/ with a `.reason.txt`) and records it
    in `scans`: a file's content (sha256) is ingested once, a copy of it is quarantined as a duplicate;
 2. registers the new scans with the latest completed round's model, if there is one (each gets its
    candidate file under rounds/<n>/candidates/); they stay pending for the next round;

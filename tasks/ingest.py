@@ -6,8 +6,9 @@ from __future__ import annotations
 from prefect import task
 
 from bliss_core import tables
+from bliss_core.ingest import ingest_files, return_orphans
 from bliss_core.plan import plan_round
-from bliss_core.workspace import ingest_files, ready_inbox_files, return_orphans
+from bliss_core.workspace import ready_inbox_files
 from tasks._common import NO_CACHE_OPTIONS, logger, open_workspace, read
 
 
@@ -16,7 +17,7 @@ def ingest_inbox_files(workspace: str, settle_seconds: float, split: str = "unre
     """Validate every complete inbox file and move it into scans/ (or quarantine/ with its reason), one
     `scans` row each; files still being written stay in the inbox for a later run. Stored files without a row
     (left by an interrupted ingest) go back to the inbox first.
-    Returns {"records": [one per file, as bliss_core.workspace.ingest_files], "waiting": [file names]}."""
+    Returns {"records": [one per file, as bliss_core.ingest.ingest_files], "waiting": [file names]}."""
     ws = open_workspace(workspace)
     log = logger()
     with tables.file_lock(ws.root / "ingest"):  # the lock of ingest_files: no ingest is mid-file now

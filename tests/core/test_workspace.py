@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bliss_core import tables, workspace
+from bliss_core import ingest, tables, workspace
 from bliss_core.errors import ConfigError, ScanError, WorkspaceError
+from bliss_core.ingest import ingest_files, sanitize_name
 from bliss_core.scan_io import read_scan, write_point_cloud_ply
-from bliss_core.workspace import Workspace, ingest_files, load_scan, sanitize_name
+from bliss_core.workspace import Workspace, load_scan
 
 NOW = datetime(2024, 5, 1, 9, 0, tzinfo=timezone.utc)
 SAFE = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -186,7 +187,7 @@ def test_same_content_is_not_processed_twice(ws, tmp_path, monkeypatch):
     data = first.read_bytes()
     ingest_files(ws, [first], now=NOW)
     calls = []
-    monkeypatch.setattr(workspace, "read_scan", lambda *a, **k: calls.append(a) or read_scan(*a, **k))
+    monkeypatch.setattr(ingest, "read_scan", lambda *a, **k: calls.append(a) or read_scan(*a, **k))
 
     again = tmp_path / "in" / "alice_copy.ply"
     again.write_bytes(data)
@@ -302,16 +303,16 @@ def test_reingest_quarantined_with_better_options(ws, tmp_path):
     src = write_point_cloud_ply(tmp_path / "yup.ply", z_up_to_y_up(body_points()))
     (rec,) = ingest_files(ws, [src], up_axis="z")  # wrong up axis: depth is not a height
     assert rec["reason"] == "implausible_size"
-    again = workspace.reingest_quarantined(ws, "yup", up_axis="z")
+    again = ingest.reingest_quarantined(ws, "yup", up_axis="z")
     assert again["status"] == "quarantined" and (ws.quarantine_dir / "yup.ply").exists()
-    fixed = workspace.reingest_quarantined(ws, "yup")
+    fixed = ingest.reingest_quarantined(ws, "yup")
     assert fixed["status"] == "ok" and fixed["path"] == "scans/yup.ply"
     assert not any(ws.quarantine_dir.iterdir())  # file moved, our reason note removed
     assert load_scan(ws, "yup").up_axis == "y"
     row = tables.read_table(ws.table_path("scans"), "scans").iloc[0]
     assert (row["status"], row["reason"], row["n_points"]) == ("ok", "", 3000)
     with pytest.raises(ConfigError, match="nothing to retry"):
-        workspace.reingest_quarantined(ws, "yup")
+        ingest.reingest_quarantined(ws, "yup")
 
 
 def z_up_to_y_up(points):

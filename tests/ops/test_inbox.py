@@ -13,7 +13,8 @@ import pytest
 
 from bliss_core import tables
 from bliss_core.errors import ConfigError, WorkspaceError
-from bliss_core.workspace import Workspace, ingest_files, ready_inbox_files, return_orphans, workspace_lock
+from bliss_core.ingest import ingest_files, return_orphans
+from bliss_core.workspace import Workspace, ready_inbox_files, workspace_lock
 from tests.conftest import PROJECT
 from tests.ops.scans import crude_body, xyz_bytes
 

@@ -235,6 +235,16 @@ class ScanIndex:
         self._setup(np.array(state["points_sorted"]), np.array(state["order"]), int(state["leafsize"]))
 
     @property
+    def points_sorted(self) -> np.ndarray:
+        """(P, 3) the scan points in Z-order (read-only), the points `tree` indexes."""
+        return self._points_sorted
+
+    @property
+    def tree(self) -> KDTree:
+        """The KD-tree over `points_sorted`: its query indices are rows of `points_sorted`."""
+        return self._tree
+
+    @property
     def n_points(self) -> int:
         """P, the number of scan points."""
         return int(self._order.shape[0])

@@ -42,6 +42,7 @@ import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
 from bliss_core import fit, fit_energy, fit_model, poisson
+from bliss_core.chamfer import ScanIndex
 from bliss_core.errors import ConfigError
 from bliss_core.shape_space import ShapeSpace
 
@@ -191,13 +192,11 @@ def _offset_targets(posed: np.ndarray, normals: np.ndarray, blended: np.ndarray,
 
 
 def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig | None = None,
-              solver: OffsetSolver | None = None) -> FinalFitResult:
+              solver: OffsetSolver | None = None, index: ScanIndex | None = None) -> FinalFitResult:
     """Refine a registration (canonical `verts` (V, 3), `pose` (J*3 + 3,)) to scan `points` (P, 3), all in the
     pipeline frame (metres, z up). `model` is the round's fit model (template, shape space, g's settings);
-    `solver` (`OffsetSolver` of the template and config) may be passed to reuse its factorization.
-    Deterministic."""
-    from pykdtree.kdtree import KDTree
-
+    `solver` (`OffsetSolver` of the template and config) and `index` (`ScanIndex` of the points) may be passed
+    to reuse a factorization and a KD-tree. Deterministic."""
     t0 = time.perf_counter()
     cfg = config or FinalFitConfig()
     fit_cfg = model.config
@@ -209,7 +208,7 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
         solver = OffsetSolver(model.faces, len(base), cfg)
     rng = np.random.default_rng(cfg.seed)
     subset = scan[rng.choice(len(scan), min(cfg.points, len(scan)), replace=False)]
-    stage = fit_energy._Stage(subset, scan, KDTree(scan))
+    stage = fit_energy._Stage.of_index(subset, index if index is not None else ScanIndex(scan))
     offsets = np.zeros_like(base)
     m = _at_shape(model, base, cfg.fit_betas)
     state = _state_of(model, pose, np.zeros(model.space.n_components))

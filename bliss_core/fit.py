@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from bliss_core.chamfer import ScanIndex, chamfer
 from bliss_core.errors import ScanError
 from bliss_core.fit_config import FitConfig
 from bliss_core.fit_energy import _linearize, _match, _Stage
@@ -109,14 +110,16 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
     return s, posed, energy, converged
 
 
-def project_scan(model: FitModel, points, config: FitConfig | None = None) -> FitResult:
+def project_scan(model: FitModel, points, config: FitConfig | None = None,
+                 index: ScanIndex | None = None) -> FitResult:
     """g(S): fit pose and whitened shape coefficients to scan points (P, 3) in the pipeline frame
-    (metres, z up, on the floor z=0). Deterministic for the same inputs."""
-    from bliss_core.chamfer import ScanIndex, chamfer
+    (metres, z up, on the floor z=0). `index` (a `ScanIndex` of the same points) may be passed to share its
+    KD-tree with later stages. Deterministic for the same inputs."""
 
     t0 = time.perf_counter()
     cfg = config or model.config
     scan = _check_scan(points)
+    index = index if index is not None else ScanIndex(scan)
     rng = np.random.default_rng(cfg.seed)
     coarse = scan[rng.choice(len(scan), min(cfg.coarse_points, len(scan)), replace=False)]
     fine = scan[rng.choice(len(scan), min(cfg.fine_points, len(scan)), replace=False)]
@@ -140,9 +143,9 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None) -> Fi
     s, _, _, _ = _iterate(model, best[0], coarse_stage, coarse_radii, cfg)
     fine_cfg = dataclasses.replace(cfg, **{k: getattr(cfg, k) * cfg.fine_prior_scale for k in
                                            ("pose_prior_weight", "upright_prior_weight", "shape_prior_weight")})
-    s, posed, _, converged = _iterate(model, s, _Stage.of(fine, scan), fine_radii, fine_cfg)
+    s, posed, _, converged = _iterate(model, s, _Stage.of_index(fine, index), fine_radii, fine_cfg)
 
-    score = chamfer(posed.verts, ScanIndex(scan))
+    score = chamfer(posed.verts, index)
     ok = converged and score.chamfer_mm <= cfg.max_fit_chamfer_mm
     message = "" if ok else (f"fit Chamfer {score.chamfer_mm:.1f} mm exceeds {cfg.max_fit_chamfer_mm} mm"
                              if score.chamfer_mm > cfg.max_fit_chamfer_mm else "energy still decreasing")

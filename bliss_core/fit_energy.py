@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 from pykdtree.kdtree import KDTree
 
+from bliss_core.chamfer import ScanIndex
 from bliss_core.fit_config import FitConfig
-from bliss_core.fit_model import FitModel, _Posed, _rotation_log, _State, _translation_shape_derivative
+from bliss_core.fit_model import FitModel, _Posed, _rotation_log, _State, _translation_shape_derivative, subtree_sums
 
 # ---- residuals and their Jacobian --------------------------------------------------------------------------
 
@@ -42,22 +43,22 @@ def _vertex_rows(m: FitModel, posed: _Posed) -> np.ndarray:
     """
     w, normals = m.weights, posed.normals
     n_verts, n_groups = w.shape
+    rows = np.empty((n_verts, 3 + 3 * n_groups + m.basis.shape[-1]))
+    rows[:, :3] = normals
     # u[b, v] = sum_{g in subtree(b)} w_g(v) (A_g v - p_b)
-    u = (m.in_subtree @ posed.weighted.reshape(n_groups, -1)).reshape(n_groups, n_verts, 3)
-    u -= (m.in_subtree @ w.T)[..., None] * posed.joints_posed[:, None, :]
-    n = normals[None]
-    rot_rows = np.empty_like(u)  # n.(delta x u) = delta.(u x n); np.cross is slow on small last axes
+    u = subtree_sums(m.parent, posed.weighted)
+    u -= m.subtree_weights[..., None] * posed.joints_posed[:, None, :]
+    # rotation rows, written in place as (V, G, 3): n.(delta x u) = delta.(u x n); np.cross is slow on small axes
+    rot_rows, u, n = rows[:, 3:3 + 3 * n_groups].reshape(n_verts, n_groups, 3), u.transpose(1, 0, 2), normals[:, None]
     rot_rows[..., 0] = u[..., 1] * n[..., 2] - u[..., 2] * n[..., 1]
     rot_rows[..., 1] = u[..., 2] * n[..., 0] - u[..., 0] * n[..., 2]
     rot_rows[..., 2] = u[..., 0] * n[..., 1] - u[..., 1] * n[..., 0]
-    rot_rows = rot_rows.transpose(1, 0, 2).reshape(n_verts, -1)
     # shape: d v / d beta = sum_g w_g (R_g basis_v + d t_g / d beta)
     blended_r = (w @ posed.glob_r.reshape(len(m.bones), 9)).reshape(-1, 3, 3)
     rn = np.einsum("vji,vj->vi", blended_r, normals)  # n^T R_blend
-    shape_rows = np.einsum("vi,vik->vk", rn, m.basis)
     dt = (w @ _translation_shape_derivative(m, posed).reshape(n_groups, -1)).reshape(n_verts, 3, -1)
-    shape_rows += np.einsum("vi,vik->vk", normals, dt)
-    return np.concatenate([normals, rot_rows, shape_rows], axis=1)
+    rows[:, 3 + 3 * n_groups:] = np.einsum("vi,vik->vk", rn, m.basis) + np.einsum("vi,vik->vk", normals, dt)
+    return rows
 
 
 def _prior_terms(m: FitModel, s: _State, posed: _Posed, cfg: FitConfig):
@@ -123,6 +124,11 @@ class _Stage:
     def of(cls, points: np.ndarray, target: np.ndarray | None = None, tree: KDTree | None = None) -> "_Stage":
         target = points if target is None else target
         return cls(points, target, tree if tree is not None else KDTree(target))
+
+    @classmethod
+    def of_index(cls, points: np.ndarray, index: ScanIndex) -> "_Stage":
+        """`points` for the scan -> model terms, the whole scan of `index` (its KD-tree) for the model -> scan."""
+        return cls(points, index.points_sorted, index.tree)
 
 
 def _match(verts: np.ndarray, stage: _Stage) -> _Match:

@@ -58,6 +58,8 @@ class FitModel:
         self.weights = np.zeros((t.n_verts, n_groups))
         for j in range(t.n_joints):
             self.weights[:, group[j]] += t.weights[:, j]
+        if any(self.parent[g] >= g for g in range(1, n_groups)):
+            raise TemplateError(f"FIT_BONES must list every bone after its parent (template {t.name!r})")
         # in_subtree[b, g]: group g moves with bone b
         self.in_subtree = np.eye(n_groups, dtype=bool)
         for g in range(n_groups):
@@ -65,6 +67,7 @@ class FitModel:
             while a >= 0:
                 self.in_subtree[a, g] = True
                 a = self.parent[a]
+        self.subtree_weights = subtree_sums(self.parent, self.weights.T)  # (G, V): sum of w_g over b's subtree
         # shape: X0 = mean + basis @ betas, joints likewise (the regressor is linear)
         k = s.n_components
         self.basis = (s.components * s.stddev[:, None]).T.reshape(t.n_verts, 3, k)  # (V, 3, K)
@@ -77,6 +80,15 @@ class FitModel:
         self.is_trunk = np.array([b.startswith(("spine", "neck", "head", "clavicle")) for b in FIT_BONES])
         self.faces = t.faces
         self.vertex_faces = incidence(t.faces, t.n_verts)
+
+
+def subtree_sums(parent: np.ndarray, per_group: np.ndarray) -> np.ndarray:
+    """(G, ...) -> (G, ...): for each bone b, the sum of `per_group` over the groups that move with it (b and its
+    descendants). `parent[g] < g`: one pass from the leaves up (cheaper than a (G x G) product with in_subtree)."""
+    out = np.array(per_group, dtype=np.float64, copy=True)
+    for g in range(len(out) - 1, 0, -1):
+        out[parent[g]] += out[g]
+    return out
 
 
 # ---- model evaluation --------------------------------------------------------------------------------------

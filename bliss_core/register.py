@@ -66,14 +66,16 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
     final fit, posing (module doc, stages 1-4). Raises ScanError for unusable points."""
     t0 = time.perf_counter()
     points = np.asarray(subsample_points(points), dtype=np.float64)  # bounded time and memory, any scan size
-    fit = project_scan(model.fit_model, points)  # 1. g
+    index = ScanIndex(points)  # one KD-tree of the scan for g and the final fit
+    fit = project_scan(model.fit_model, points, index=index)  # 1. g
     t1 = time.perf_counter()
     fit_pose = np.asarray(fit.pose, dtype=np.float64)
     deformed = model.deformer.deform(model.template, fit.x0, fit_pose, points)  # 2. f
     t2 = time.perf_counter()
     verts, pose, posed = deformed.verts, deformed.pose, deformed.posed
     if model.offset_solver is not None:  # 3. the final fit
-        refined = final_fit(model.fit_model, verts, pose, points, model.config.final_fit, model.offset_solver)
+        refined = final_fit(model.fit_model, verts, pose, points, model.config.final_fit, model.offset_solver,
+                            index)
         verts, pose, posed = refined.verts, refined.pose, refined.posed
     if posed is None:  # 4. pose
         posed = pose_registration(model.template, verts, pose)

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from bliss_core import skinning
+from bliss_core.chamfer import ScanIndex
 from bliss_core.errors import ScanError, TemplateError
 from bliss_core.fit import FitConfig, FitModel, project_scan
-from bliss_core.fit_model import FIT_BONES
+from bliss_core.fit_model import FIT_BONES, subtree_sums
 from bliss_core.fit_start import facing_candidates
 from bliss_core.metrics import v2v_cm
 from bliss_core.scanner import scan_mesh
@@ -97,8 +98,17 @@ def test_result_record_is_consistent(template, space, model):
     # the full-skeleton pose vector reproduces the fit's posed vertices through plain LBS
     posed = skinning.pose_verts(r.x0, r.pose, template.weights, template.joint_regressor, template.parents)
     np.testing.assert_allclose(posed, r.posed, atol=1e-6)
-    again = project_scan(model, points)
-    np.testing.assert_array_equal(again.x0, r.x0)  # deterministic
+    again = project_scan(model, points, index=ScanIndex(points))
+    np.testing.assert_array_equal(again.x0, r.x0)  # deterministic, and a shared scan index changes nothing
+    np.testing.assert_array_equal(again.pose, r.pose)
+
+
+def test_subtree_sums_match_the_subtree_matrix(model):
+    """The one-pass sums over each bone's subtree equal the (G x G) product with in_subtree (a naive oracle)."""
+    per_group = np.random.default_rng(0).normal(size=(len(model.bones), 7, 3))
+    np.testing.assert_allclose(subtree_sums(model.parent, per_group),
+                               np.einsum("bg,gvi->bvi", model.in_subtree.astype(float), per_group), atol=1e-12)
+    np.testing.assert_allclose(model.subtree_weights, model.in_subtree.astype(float) @ model.weights.T, atol=1e-12)
 
 
 def test_a_scan_that_is_not_a_body_is_flagged(model):

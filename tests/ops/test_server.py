@@ -6,6 +6,7 @@ The secured server listens on 0.0.0.0 with an auth string and, where Debian's Po
 
 from __future__ import annotations
 
+import asyncio
 import glob
 import os
 import pwd
@@ -19,6 +20,7 @@ import pytest
 
 from bliss_core.errors import ConfigError
 from bliss_cli import mask_password, server_env
+from flows._server import _wrap_ui, send_pages_to_v2
 from tests.conftest import PROJECT
 from tests.ops.conftest import BLISS, Server, base_env, free_port
 
@@ -60,6 +62,79 @@ def test_cli_refuses_an_open_server_without_auth():
     run = subprocess.run([*BLISS, "server", "--host", "0.0.0.0", "--port", str(free_port())], env=base_env(),
                          cwd=PROJECT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and "without authentication" in run.stderr
+
+
+# ---- the UI: every page in V2 ------------------------------------------------------------------------------
+
+PAGE = {"accept": "text/html,application/xhtml+xml", "sec-fetch-mode": "navigate", "sec-fetch-dest": "document"}
+
+
+def _request(wrap, path: str, headers: dict | None = None, method: str = "GET", query: bytes = b"",
+             root_path: str = "") -> tuple[int, str | None]:
+    """(status, location) of one request to `wrap(ui)`, where the UI `ui` answers 200 to everything."""
+    sent = []
+
+    async def ui(scope, receive, send):
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"ui"})
+
+    async def receive():
+        return {"type": "http.request", "body": b""}
+
+    async def send(message):
+        sent.append(message)
+
+    scope = dict(type="http", method=method, path=root_path + path, root_path=root_path, query_string=query,
+                 headers=[(k.encode(), v.encode()) for k, v in (headers or {}).items()])
+    asyncio.run(wrap(ui)(scope, receive, send))
+    start = sent[0]
+    location = dict(start["headers"]).get(b"location")
+    return start["status"], location.decode() if location else None
+
+
+def test_pages_of_the_v1_ui_are_sent_to_the_same_page_of_v2():
+    """Issue 16, item 11: Prefect's links (View at <ui>/runs/flow-run/<id>) and bookmarks are V1 paths; a browser
+    loading one gets the same page of V2 (the UI Prefect 3.9 defaults to and 3.10 keeps), query included."""
+    def app(ui):
+        return send_pages_to_v2(ui, "/", "/v2")
+
+    assert _request(app, "/runs/flow-run/abc", PAGE) == (307, "/v2/runs/flow-run/abc")
+    assert _request(app, "/runs/flow-run/abc", PAGE, query=b"tab=Artifacts") == (
+        307, "/v2/runs/flow-run/abc?tab=Artifacts")
+    assert _request(app, "/artifacts/artifact/x", {"accept": "text/html"}) == (307, "/v2/artifacts/artifact/x")
+    assert _request(app, "/", PAGE) == (307, "/v2/")
+    assert _request(app, "/flows/flow/a b", PAGE) == (307, "/v2/flows/flow/a%20b")
+    # what is not a V1 page load passes: V2 itself, the settings, scripts and API-style calls, other methods
+    for path, headers, method in (("/v2/runs/flow-run/abc", PAGE, "GET"), ("/v2", PAGE, "GET"),
+                                  ("/ui-settings", PAGE, "GET"),
+                                  ("/assets/index.js", {"accept": "*/*", "sec-fetch-dest": "script"}, "GET"),
+                                  ("/runs/flow-run/abc", {"accept": "application/json"}, "GET"),
+                                  ("/runs/flow-run/abc", PAGE, "POST")):
+        assert _request(app, path, headers, method) == (200, None), (path, headers, method)
+    # a browser that chose V1 (V2's "Switch to V1 UI" sets the cookie) keeps it
+    assert _request(app, "/runs/flow-run/abc", {**PAGE, "cookie": "a=1; prefect_ui_version=v1"}) == (200, None)
+    assert _request(app, "/runs/flow-run/abc", {**PAGE, "cookie": "prefect_ui_version=v2"})[0] == 307
+    # a UI served under a base path (PREFECT_UI_SERVE_BASE=/prefect: V1 there, V2 at /prefect/v2)
+    def based(ui):
+        return send_pages_to_v2(ui, "/prefect", "/prefect/v2")
+
+    assert _request(based, "/prefect/runs/flow-run/abc", PAGE) == (307, "/prefect/v2/runs/flow-run/abc")
+    assert _request(based, "/prefect", PAGE) == (307, "/prefect/v2/")
+    assert _request(based, "/prefect/v2/runs", PAGE) == (200, None)
+    assert _request(based, "/elsewhere", PAGE) == (200, None)
+    assert _request(app, "/runs", PAGE, root_path="/proxy") == (307, "/proxy/v2/runs")
+
+
+def test_a_prefect_without_the_v1_ui_is_left_alone():
+    """Where Prefect no longer serves V1 beside V2 (no `_resolve_ui_base_urls`), `bliss server` changes nothing."""
+    import types
+
+    def create_ui_app(ephemeral):
+        return "prefect's ui"
+
+    server = types.SimpleNamespace(create_ui_app=create_ui_app)
+    _wrap_ui(server)
+    assert server.create_ui_app is create_ui_app
 
 
 # ---- a real server with auth (and PostgreSQL where installed) ----------------------------------------------
@@ -162,6 +237,9 @@ def test_only_the_probes_and_the_ui_shell_answer_without_credentials(secured):
         assert settings.status_code == 200 and settings.json()["auth"] == "BASIC"
         assert AUTH.split(":")[1] not in settings.text
         assert c.get("/", headers={"accept": "text/html"}, follow_redirects=True).status_code == 200
+        page = c.get("/runs/flow-run/any", headers={"accept": "text/html"})  # a V1 page: sent to V2's
+        assert page.status_code == 307 and page.headers["location"] == "/v2/runs/flow-run/any"
+        assert c.get(page.headers["location"], headers={"accept": "text/html"}).status_code == 200
     with httpx.Client(base_url=secured.url, timeout=30, auth=tuple(AUTH.split(":", 1))) as c:
         assert c.get("/api/openapi.json").status_code == 200 and c.get("/docs").status_code == 200
     commands = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout

@@ -71,6 +71,17 @@ class Browser:
     def goto(self, url: str) -> None:
         self.call("Page.navigate", url=url)
 
+    def click(self, element: str, timeout: float = 60.0) -> None:
+        """Click, as a mouse does (press and release at its centre), the element that the JavaScript expression
+        `element` returns, once it is on the page. UIs that act on the press (Radix tabs) see it, which an
+        element.click() from script would not give them."""
+        box = self.wait_for(f"(() => {{ const e = {element}; if (!e) return null; e.scrollIntoView({{block: 'center'}});"
+                            " const r = e.getBoundingClientRect(); return r.width > 0 && [r.x + r.width / 2,"
+                            " r.y + r.height / 2]; })()", timeout)
+        self.call("Input.dispatchMouseEvent", type="mouseMoved", x=box[0], y=box[1])
+        for kind in ("mousePressed", "mouseReleased"):
+            self.call("Input.dispatchMouseEvent", type=kind, x=box[0], y=box[1], button="left", clickCount=1)
+
     def wait_for(self, expression: str, timeout: float = 60.0):
         """Poll a JavaScript expression until it is truthy; returns its value (TimeoutError otherwise)."""
         deadline = time.monotonic() + timeout

@@ -1,7 +1,7 @@
 """`bliss serve` against a real local Prefect server: a team drops a batch into the inbox (good files, bad
 ones, one still being written, one uploaded under a .part name) and finds it ingested, quarantined with
-reasons, registered, and a round started once enough scans are new; then the round's flow run in the UI,
-in headless Chromium; then a clean stop."""
+reasons, registered, and a round started once enough scans are new; then the round's flow run and its artifacts
+in the UI users get (Prefect's V2 UI), in headless Chromium; then a clean stop."""
 
 from __future__ import annotations
 
@@ -11,8 +11,11 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
+import httpx
 import numpy as np
+import pandas as pd
 import pytest
 
 from bliss_core import tables
@@ -188,31 +191,113 @@ def test_nothing_is_processed_twice(round_one, served, ops_server):
     assert states <= {"COMPLETED", "CANCELLED", "SCHEDULED", "PENDING", "RUNNING"}, states  # none failed
 
 
+V1_BANNER = "The V1 UI will be removed"
+CARDS = """[...document.querySelectorAll('[data-testid=flow-run-artifacts-grid] a')].map(a => ({
+    type: a.querySelector('[data-slot=card-header]').innerText.trim(), key: a.querySelector('h3').innerText.trim(),
+    description: a.querySelector('hr ~ *')?.innerText.trim() ?? '', href: a.getAttribute('href')}))"""
+TABLE = """(() => { const t = document.querySelector('[data-testid=table-display] table'); return t && {
+    columns: [...t.querySelectorAll('thead th')].map(h => h.innerText.trim()),
+    rows: [...t.querySelectorAll('tbody tr')].map(r => [...r.querySelectorAll('td')].map(d => d.innerText.trim()))}; })()"""
+
+
+def _open_card(b: Browser, key: str, ui: str) -> None:
+    """Click the artifact card `key` of the flow run's Artifacts tab; wait for the artifact's own page."""
+    b.click(f"[...document.querySelectorAll('[data-testid=flow-run-artifacts-grid] a')]"
+            f".find(a => a.querySelector('h3').innerText.trim() === '{key}')")
+    b.wait_for(f"location.pathname.startsWith('{ui}/artifacts/artifact/') && "
+               f"document.querySelector('[data-slot=breadcrumb-link]')?.innerText.trim() === '{key}'")
+
+
+def _back_to_artifacts(b: Browser) -> None:
+    b.evaluate("history.back()")
+    b.wait_for("document.querySelector('[data-testid=flow-run-artifacts-grid] a') !== null")
+
+
 @pytest.mark.skipif(chromium_path() is None, reason="needs Debian's chromium (apt-get install chromium; ./run.sh test "
                                                      "installs it)")
-def test_ui_shows_the_round_with_its_artifacts(round_one, ops_server, tmp_path):
+def test_ui_shows_the_round_with_its_artifacts(round_one, ops_server, served, tmp_path):
+    """The round in the UI a user gets (Prefect's V2 UI), reached the way users reach it: the server's address,
+    then the link that every flow run logs ("View at <ui>/runs/flow-run/<id>", a V1 path that `bliss server`
+    sends to V2). On the flow run's page: its name and state, the Artifacts tab with the round's four cards;
+    each artifact's own page with its content: the rounds and figures tables (cell by cell against the Parquet
+    tables), the markdown summary with its histograms, the progress at 100 %."""
+    settings = httpx.get(f"{ops_server.url}/ui-settings", timeout=30).json()
+    assert settings["default_ui"] == "v2", settings
+    ui = settings["v2_base_url"].rstrip("/")  # "/v2" in Prefect 3.9
+    rounds = tables.read_table(served.ws / "tables" / "rounds.parquet", tables.ROUNDS)
+    row = SimpleNamespace(**next(r for r in rounds.to_dict("records") if r["round"] == 1))  # each column's type
+    seen = []
     with Browser(free_port()) as b:
-        b.goto(f"{ops_server.url}/runs/flow-run/{round_one}")
-        b.wait_for("document.getElementById('artifacts') !== null")
-        b.evaluate("document.getElementById('artifacts').click()")
-        # the cards render one by one: wait until the last of them (the progress at 100 %) is on the page
-        done = f"scans registered: {ROUND_AT} of {ROUND_AT}"
-        text = b.wait_for(f"document.body.innerText.includes('{NAME}-round-1-summary') && "
-                          f"document.body.innerText.includes('{done}') && document.body.innerText")
-        time.sleep(1.0)  # let the cards finish rendering
+        b.goto(ops_server.url)  # what a user types: the default UI, V2
+        b.wait_for(f"location.pathname.startsWith('{ui}/') && "
+                   "[...document.querySelectorAll('a')].some(a => a.innerText.trim() === 'Runs')")
+        seen.append(b.text())
+        b.goto(f"{ops_server.url}/runs/flow-run/{round_one}")  # Prefect's link to the run: V1's path
+        b.wait_for(f"location.pathname === '{ui}/runs/flow-run/{round_one}'")
+        name = b.wait_for("document.querySelector('[data-slot=breadcrumb-page]')?.innerText.trim()")
+        state = b.evaluate("document.querySelector('nav[aria-label=breadcrumb]').parentElement"
+                           ".querySelector('[data-slot=badge]').innerText.trim()")
+        assert (name, state) == ("round-1", "Completed")
+        b.click("[...document.querySelectorAll('[role=tab]')].find(t => t.innerText.trim() === 'Artifacts')")
+        b.wait_for("new URLSearchParams(location.search).get('tab') === 'Artifacts'")
+        # the cards render one by one: wait for one card per artifact of the run (as the API counts them), each
+        # with its description, the progress at 100 %
+        done = f"round 1: scans registered: {ROUND_AT} of {ROUND_AT}"
+        with ops_server.client() as api:
+            n_artifacts = len(api.post("/artifacts/filter", json=dict(artifacts=dict(
+                flow_run_id=dict(any_=[round_one])))).json())
+        cards = b.wait_for(f"(() => {{ const c = {CARDS}; return c.length === {n_artifacts} && "
+                           f"c.every(x => x.description) && c.some(x => x.description === '{done}') && c; }})()")
+        time.sleep(1.0)  # let the cards finish rendering, for the screenshot
         shot = b.screenshot(tmp_path / "ui-round.png")
-        for kind, key in (("TABLE", "round-1-figures"), ("MARKDOWN", "round-1-summary"),
-                          ("PROGRESS", "round-1-progress")):
-            assert f"{kind}\n{NAME}-{key}" in text, text[:3000]
-        assert "round-1" in text and "Completed" in text
-        assert done in text  # the progress artifact at 100 %
-        # the summary artifact's own page: the markdown rendered, histograms included
-        b.evaluate(f"[...document.querySelectorAll('a')].find(a => a.innerText.includes('{NAME}-round-1-summary'))"
-                   ".click()")
-        summary = b.wait_for("document.body.innerText.includes('threshold') && document.body.innerText")
-        assert "BLiSS round 1" in summary and "accepted" in summary
-        b.wait_for("[...document.images].some(i => i.src.startsWith('data:image/png') && i.naturalWidth > 0)")
+        seen.append(b.text())
+        assert sorted((c["type"], c["key"]) for c in cards) == [
+            ("MARKDOWN", f"{NAME}-round-1-summary"), ("PROGRESS", f"{NAME}-round-1-progress"),
+            ("TABLE", f"{NAME}-round-1-figures"), ("TABLE", f"{NAME}-rounds")], cards
+        assert all(c["href"].startswith(f"{ui}/artifacts/artifact/") for c in cards), cards
+        described = {c["key"]: c["description"] for c in cards}
+        assert described[f"{NAME}-round-1-summary"] == f"BLiSS round 1 of {served.ws}", described
+        assert described[f"{NAME}-round-1-figures"] == f"BLiSS round 1 of {served.ws}: figures", described
+
+        # the rounds table: every column of the Parquet table, the headline v2v among them, and round 1's row
+        _open_card(b, f"{NAME}-rounds", ui)
+        table = b.wait_for(TABLE)
+        seen.append(b.text())
+        assert table["columns"] == list(tables.ROUNDS.names) and "v2v_centred_cm" in table["columns"], table
+        assert len(table["rows"]) == 1, table
+        cells = dict(zip(table["columns"], table["rows"][0]))
+        assert cells["round"] == "1" and int(cells["n_pending"]) == ROUND_AT == row.n_pending
+        assert int(cells["n_pca"]) == row.n_pca and int(cells["n_accepted"]) == row.n_accepted
+        assert float(cells["threshold_mm"]) == row.threshold_mm  # the shortest repr, in Python and JavaScript
+        assert cells["v2v_centred_cm"] == "" and pd.isna(row.v2v_centred_cm)  # this round has no evaluation
+        _back_to_artifacts(b)
+
+        # the figures table: the threshold and the accepted count, on its first page
+        _open_card(b, f"{NAME}-round-1-figures", ui)
+        figures = b.wait_for(TABLE)
+        assert figures["columns"] == ["figure", "value"], figures
+        values = dict(map(tuple, figures["rows"]))
+        assert float(values["acceptance threshold (mm)"]) == row.threshold_mm, values
+        assert int(values["scans accepted into R_PCA"]) == row.n_accepted, values
+        _back_to_artifacts(b)
+
+        # the summary: the markdown rendered, its histograms drawn
+        _open_card(b, f"{NAME}-round-1-summary", ui)
+        summary = b.wait_for("document.querySelector('[data-testid=markdown-display]')?.innerText")
+        assert "BLiSS round 1" in summary and "threshold" in summary, summary[:2000]
+        assert f"{row.n_accepted} of {ROUND_AT} pending scans accepted" in summary, summary[:2000]
+        b.wait_for("[...document.querySelectorAll('[data-testid=markdown-display] img')].some(i => "
+                   "i.src.startsWith('data:image/png') && i.complete && i.naturalWidth > 0)")
         shot_summary = b.screenshot(tmp_path / "ui-round-summary.png")
+        seen.append(b.text())
+        _back_to_artifacts(b)
+
+        # the progress: 100 %
+        _open_card(b, f"{NAME}-round-1-progress", ui)
+        progress = b.wait_for("document.querySelector('[data-testid=progress-display]')?.innerText.trim()")
+        assert progress == "Progress: 100%", progress
+        seen.append(b.text())
+    assert not [t for t in seen if V1_BANNER in t]  # no page was V1's
     assert shot.stat().st_size > 20_000
     REPORT_PNG.parent.mkdir(parents=True, exist_ok=True)
     for src, name in ((shot, "ui-round.png"), (shot_summary, "ui-round-summary.png")):

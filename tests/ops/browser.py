@@ -75,9 +75,9 @@ class Browser:
         """Click, as a mouse does (press and release at its centre), the element that the JavaScript expression
         `element` returns, once it is on the page. UIs that act on the press (Radix tabs) see it, which an
         element.click() from script would not give them."""
-        box = self.wait_for(f"(() => {{ const e = {element}; if (!e) return null; e.scrollIntoView({{block: 'center'}});"
-                            " const r = e.getBoundingClientRect(); return r.width > 0 && [r.x + r.width / 2,"
-                            " r.y + r.height / 2]; })()", timeout)
+        box = self.wait_for(f"(() => {{ const e = {element}; if (!e) return null;"
+                            " e.scrollIntoView({block: 'center'}); const r = e.getBoundingClientRect();"
+                            " return r.width > 0 && [r.x + r.width / 2, r.y + r.height / 2]; })()", timeout)
         self.call("Input.dispatchMouseEvent", type="mouseMoved", x=box[0], y=box[1])
         for kind in ("mousePressed", "mouseReleased"):
             self.call("Input.dispatchMouseEvent", type=kind, x=box[0], y=box[1], button="left", clickCount=1)

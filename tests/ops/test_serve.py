@@ -197,7 +197,8 @@ CARDS = """[...document.querySelectorAll('[data-testid=flow-run-artifacts-grid] 
     description: a.querySelector('hr ~ *')?.innerText.trim() ?? '', href: a.getAttribute('href')}))"""
 TABLE = """(() => { const t = document.querySelector('[data-testid=table-display] table'); return t && {
     columns: [...t.querySelectorAll('thead th')].map(h => h.innerText.trim()),
-    rows: [...t.querySelectorAll('tbody tr')].map(r => [...r.querySelectorAll('td')].map(d => d.innerText.trim()))}; })()"""
+    rows: [...t.querySelectorAll('tbody tr')].map(r => [...r.querySelectorAll('td')].map(d => d.innerText.trim()))};
+})()"""
 
 
 def _open_card(b: Browser, key: str, ui: str) -> None:

@@ -157,7 +157,7 @@ def main() -> None:
         for name, (verts, pose) in inputs.items():
             if name[6:-1] not in args.final_from.split(","):
                 continue
-            out = final_fit(fit_model, verts, pose, scan.points, final_cfg, solver=solver)
+            out = final_fit(fit_model, verts, pose, scan.points, final_cfg, solver=solver, index=index)
             seconds[name] = out.seconds
             posed = pose_registration(template, out.verts, out.pose)
             measure(st, name, out.verts, posed, truth, scan, truth_posed, template.faces, regions)

@@ -153,12 +153,14 @@ class BlissConfig:
     @classmethod
     def recorded(cls, data: Mapping[str, Any]) -> "BlissConfig":
         """The config a round recorded (round.json): one written before the final fit existed (no `final_fit`
-        entry) ran without it, and before g capped its shape steps (no `fit.max_shape_step`) without a cap."""
+        entry) ran without it, before g capped its shape steps (no `fit.max_shape_step`) without a cap, and before
+        g's coarse stage used a subset of the model (no `fit.coarse_vertices`) with every vertex."""
         data = dict(data)
         data.setdefault("final_fit", {"enabled": False})
         if isinstance(data.get("fit"), Mapping):
             data["fit"] = dict(data["fit"])
             data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
+            data["fit"].setdefault("coarse_vertices", None)  # nor a coarse stage at a subset of the vertices
         return cls.from_dict(data)
 
     @classmethod
@@ -191,6 +193,8 @@ class BlissConfig:
             del data["final_fit"]  # as versions before the final fit hashed it
         if data["fit"]["max_shape_step"] is None:
             del data["fit"]["max_shape_step"]  # likewise before the cap on g's shape steps
+        if data["fit"]["coarse_vertices"] is None:
+            del data["fit"]["coarse_vertices"]  # and before the coarse stage used a subset of the vertices
         data["use_njf"] = data["deformer"] != "none"
         if data["deformer"] in ("none", "njf"):
             del data["deformer"]

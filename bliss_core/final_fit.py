@@ -44,7 +44,6 @@ from scipy.spatial.transform import Rotation
 from bliss_core import fit, fit_energy, fit_model, poisson
 from bliss_core.chamfer import ScanIndex
 from bliss_core.errors import ConfigError
-from bliss_core.shape_space import ShapeSpace
 
 __all__ = ["FinalFitConfig", "FinalFitResult", "OffsetSolver", "final_fit", "uniform_laplacian"]
 
@@ -55,13 +54,13 @@ class FinalFitConfig:
 
     enabled: bool = True
     """False: the registration is the deformer's X' as it is (rounds written before this stage existed)."""
-    alternations: int = 3
+    alternations: int = 4
     """Offset steps, each after a pose step (a last pose step follows the last offset step)."""
     pose_iterations: int = 2
     """Levenberg-Marquardt iterations of each pose step."""
-    offset_iterations: int = 4
+    offset_iterations: int = 3
     """Correspondence searches of each offset step (each followed by `solves_per_match` solves)."""
-    solves_per_match: int = 4
+    solves_per_match: int = 5
     """Offset solves per correspondence search (the solves are cheap, the nearest-neighbour searches are not)."""
     relaxation: float = 1.6
     """Step of each offset solve towards its solution, (0, 2): above 1 (over-relaxation) speeds up the slow
@@ -114,11 +113,10 @@ def uniform_laplacian(faces: np.ndarray, n_verts: int) -> sp.csr_matrix:
 
 
 def _at_shape(model: fit.FitModel, verts: np.ndarray, shape_free: bool) -> fit.FitModel:
-    """A shallow copy of a fit model whose mean shape is `verts` (V, 3); its betas move along the same
+    """A shallow copy of a fit model whose shape at betas = 0 is `verts` (V, 3); its betas move along the same
     components (zero basis when not `shape_free`)."""
     m = copy.copy(model)
-    s = model.space
-    m.space = ShapeSpace(verts, s.components, s.stddev, s.explained_variance_ratio, s.n_train)
+    m.mean = np.asarray(verts, np.float64)
     m.joint_mean = np.asarray(model.template.joint_regressor[model.bones] @ verts)
     if not shape_free:
         m.basis = np.zeros_like(model.basis)
@@ -221,7 +219,7 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
         # as they are (joints included), so a canonical offset D_v moves its posed vertex by exactly B_v D_v
         shaped = base + m.basis @ state.betas
         posed = fit_model._evaluate(_at_shape(model, shaped + offsets, False), state)
-        blended = np.einsum("vg,gij->vij", m.weights, posed.glob_r)  # (V, 3, 3) B_v
+        blended = posed.blended  # (V, 3, 3) B_v
         fixed = posed.verts - np.einsum("vij,vj->vi", blended, shaped + offsets)  # (V, 3) the rest of LBS
         for _ in range(cfg.offset_iterations):
             verts_posed = np.einsum("vij,vj->vi", blended, shaped + offsets) + fixed

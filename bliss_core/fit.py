@@ -75,12 +75,16 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
     lam = cfg.damping
     converged = False
     n_rot = 3 * len(m.bones)
+    # the energy at the stage's subset of the model vertices, if any (the model is evaluated whole: normals)
+    sub = stage.vertices
+    m_energy = m if sub is None else m.of_vertices(sub)
+    at = (lambda p: p) if sub is None else (lambda p: p.of_vertices(sub))  # noqa: E731
     posed = _evaluate(m, s)
-    match = _match(posed.verts, stage)
+    match = _match(at(posed).verts, stage)
     scan = stage.points
     energy = np.inf
     for i, radius in enumerate(radii):
-        lin = _linearize(m, s, posed, match, scan, radius, cfg)
+        lin = _linearize(m_energy, s, at(posed), match, scan, radius, cfg)
         energy = lin.energy
         free = _free_parameters(m, i < len(rigid) and rigid[i])
         h, g = lin.hessian[np.ix_(free, free)], lin.gradient[free]
@@ -96,8 +100,8 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
                 step *= cfg.max_shape_step / shape_step
             trial = _apply_step(m, s, posed, step)
             trial_posed = _evaluate(m, trial)
-            trial_match = _match(trial_posed.verts, stage)
-            trial_energy = _linearize(m, trial, trial_posed, trial_match, scan, radius, cfg,
+            trial_match = _match(at(trial_posed).verts, stage)
+            trial_energy = _linearize(m_energy, trial, at(trial_posed), trial_match, scan, radius, cfg,
                                       need_jacobian=False).energy
             if trial_energy <= lin.energy:
                 converged = lin.energy - trial_energy < cfg.tolerance * lin.energy
@@ -130,7 +134,10 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None,
     facing_radii, coarse_radii = radii[:n_facing], radii[n_facing:cfg.coarse_iterations]
     fine_radii = radii[cfg.coarse_iterations:]
     rigid = [True] * cfg.rigid_iterations
-    coarse_stage = _Stage.of(coarse)
+    n_verts = model.template.n_verts
+    vertices = (None if cfg.coarse_vertices is None or cfg.coarse_vertices >= n_verts else
+                np.sort(rng.choice(n_verts, cfg.coarse_vertices, replace=False)))
+    coarse_stage = _Stage.of(coarse, vertices=vertices)
 
     # facing: start the coarse stage from each candidate, continue the one with the lower energy
     best = None
@@ -153,7 +160,7 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None,
     aa = pose[:-3].reshape(-1, 3)
     aa[model.bones] = _rotation_log(s.rot)
     pose[-3:] = s.transl
-    x0 = model.space.mean + model.basis @ s.betas
+    x0 = model.mean + model.basis @ s.betas
     yaw = float(np.degrees(Rotation.from_matrix(s.rot[0]).as_euler("zyx")[0]))
     return FitResult(betas=s.betas, pose=pose, translation=s.transl.copy(), x0=x0, posed=posed.verts,
                      fit_chamfer_mm=float(score.chamfer_mm), iterations=n_facing + cfg.coarse_iterations + cfg.fine_iterations,

@@ -16,6 +16,8 @@ class FitConfig:
 
     coarse_points: int = 3000  # scan points used in the first iterations (and the facing search)
     fine_points: int = 10000  # scan points used afterwards
+    coarse_vertices: int | None = 1500  # model vertices in the coarse stage's energy (a deterministic subset);
+    # None: all (as rounds recorded before it ran)
     facing_iterations: int = 6  # coarse iterations run from each facing candidate before one is chosen
     coarse_iterations: int = 16  # iterations on the coarse scan subset, the facing ones included
     fine_iterations: int = 8
@@ -44,6 +46,10 @@ class FitConfig:
         for name in ("robust_scale", "residual_scale", "pose_prior_deg", "max_fit_chamfer_mm"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"fit config: {name} must be > 0, got {getattr(self, name)}")
+        if self.coarse_vertices is not None and not (isinstance(self.coarse_vertices, int)
+                                                     and self.coarse_vertices >= 1):
+            raise ConfigError(f"fit config: coarse_vertices must be a positive integer or null (all), got "
+                              f"{self.coarse_vertices!r}")
         if self.max_shape_step is not None and not self.max_shape_step > 0:
             raise ConfigError(f"fit config: max_shape_step must be > 0 or null (no cap), got {self.max_shape_step}")
         if not (self.trust_radius[0] >= self.trust_radius[1] > 0):

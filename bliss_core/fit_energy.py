@@ -45,8 +45,8 @@ def _vertex_rows(m: FitModel, posed: _Posed) -> np.ndarray:
     n_verts, n_groups = w.shape
     rows = np.empty((n_verts, 3 + 3 * n_groups + m.basis.shape[-1]))
     rows[:, :3] = normals
-    # u[b, v] = sum_{g in subtree(b)} w_g(v) (A_g v - p_b)
-    u = subtree_sums(m.parent, posed.weighted)
+    # u[b, v] = sum_{g in subtree(b)} w_g(v) (A_g v - p_b), A_g v = R_g x0_v + t_g
+    u = subtree_sums(m.parent, w.T[..., None] * (posed.x0 @ posed.glob_r.transpose(0, 2, 1) + posed.glob_t[:, None]))
     u -= m.subtree_weights[..., None] * posed.joints_posed[:, None, :]
     # rotation rows, written in place as (V, G, 3): n.(delta x u) = delta.(u x n); np.cross is slow on small axes
     rot_rows, u, n = rows[:, 3:3 + 3 * n_groups].reshape(n_verts, n_groups, 3), u.transpose(1, 0, 2), normals[:, None]
@@ -54,8 +54,7 @@ def _vertex_rows(m: FitModel, posed: _Posed) -> np.ndarray:
     rot_rows[..., 1] = u[..., 2] * n[..., 0] - u[..., 0] * n[..., 2]
     rot_rows[..., 2] = u[..., 0] * n[..., 1] - u[..., 1] * n[..., 0]
     # shape: d v / d beta = sum_g w_g (R_g basis_v + d t_g / d beta)
-    blended_r = (w @ posed.glob_r.reshape(len(m.bones), 9)).reshape(-1, 3, 3)
-    rn = np.einsum("vji,vj->vi", blended_r, normals)  # n^T R_blend
+    rn = np.einsum("vji,vj->vi", posed.blended, normals)  # n^T R_blend
     dt = (w @ _translation_shape_derivative(m, posed).reshape(n_groups, -1)).reshape(n_verts, 3, -1)
     rows[:, 3 + 3 * n_groups:] = np.einsum("vi,vik->vk", rn, m.basis) + np.einsum("vi,vik->vk", normals, dt)
     return rows
@@ -119,11 +118,13 @@ class _Stage:
     points: np.ndarray
     target: np.ndarray
     tree: KDTree
+    vertices: np.ndarray | None = None  # model vertices in the energy (None: all)
 
     @classmethod
-    def of(cls, points: np.ndarray, target: np.ndarray | None = None, tree: KDTree | None = None) -> "_Stage":
+    def of(cls, points: np.ndarray, target: np.ndarray | None = None, tree: KDTree | None = None,
+           vertices: np.ndarray | None = None) -> "_Stage":
         target = points if target is None else target
-        return cls(points, target, tree if tree is not None else KDTree(target))
+        return cls(points, target, tree if tree is not None else KDTree(target), vertices)
 
     @classmethod
     def of_index(cls, points: np.ndarray, index: ScanIndex) -> "_Stage":

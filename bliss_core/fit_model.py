@@ -13,6 +13,7 @@ u_b = sum_{g in subtree(b)} w_g(v) (A_g v - p_b) (the Jacobian rows of `fit_ener
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,6 +73,7 @@ class FitModel:
         k = s.n_components
         self.basis = (s.components * s.stddev[:, None]).T.reshape(t.n_verts, 3, k)  # (V, 3, K)
         regressor = t.joint_regressor[self.bones]
+        self.mean = s.mean  # (V, 3) the shape at betas = 0
         self.joint_mean = np.asarray(regressor @ s.mean)  # (G, 3)
         self.joint_basis = np.stack([regressor @ self.basis[:, :, i] for i in range(k)], axis=-1)  # (G, 3, K)
         a_pose = t.a_pose[: t.n_joints * 3].reshape(t.n_joints, 3)[self.bones]
@@ -80,6 +82,15 @@ class FitModel:
         self.is_trunk = np.array([b.startswith(("spine", "neck", "head", "clavicle")) for b in FIT_BONES])
         self.faces = t.faces
         self.vertex_faces = incidence(t.faces, t.n_verts)
+
+    def of_vertices(self, index: np.ndarray) -> "FitModel":
+        """A shallow copy whose per-vertex arrays hold the vertices `index` only: the energy and its Jacobian
+        at a subset of the model (`_Posed.of_vertices`). It cannot be evaluated (normals need the whole mesh)."""
+        m = copy.copy(self)
+        m.mean, m.basis, m.weights = self.mean[index], self.basis[index], self.weights[index]
+        m.subtree_weights = self.subtree_weights[:, index]
+        m.faces = m.vertex_faces = None
+        return m
 
 
 def subtree_sums(parent: np.ndarray, per_group: np.ndarray) -> np.ndarray:
@@ -139,29 +150,35 @@ class _State:
 @dataclass
 class _Posed:
     verts: np.ndarray  # (V, 3)
-    weighted: np.ndarray  # (G, V, 3) w_g(v) A_g v: the posed vertices are its sum over groups
+    x0: np.ndarray  # (V, 3) the canonical vertices that were posed
+    blended: np.ndarray  # (V, 3, 3) sum_g w_g(v) R_g
     glob_r: np.ndarray
     glob_t: np.ndarray
     joints_posed: np.ndarray  # (G, 3)
     joints: np.ndarray  # (G, 3) canonical
     normals: np.ndarray
 
+    def of_vertices(self, index: np.ndarray) -> "_Posed":
+        """The same posed model at the vertices `index` only (see `FitModel.of_vertices`)."""
+        return _Posed(self.verts[index], self.x0[index], self.blended[index], self.glob_r, self.glob_t,
+                      self.joints_posed, self.joints, self.normals[index])
+
 
 def _evaluate(m: FitModel, s: _State) -> _Posed:
-    x0 = m.space.mean + m.basis @ s.betas
+    x0 = m.mean + m.basis @ s.betas
     joints = m.joint_mean + m.joint_basis @ s.betas
     glob_r, glob_t = _chain(m, s.rot, joints, s.transl)
-    # weighted[g, v] = w_g(v) (R_g x0_v + t_g)
-    weighted = m.weights.T[..., None] * (x0 @ glob_r.transpose(0, 2, 1) + glob_t[:, None])
-    verts = weighted.sum(0)
+    # LBS: v = sum_g w_g(v) (R_g x0_v + t_g) = (sum_g w_g(v) R_g) x0_v + sum_g w_g(v) t_g
+    blended = (m.weights @ glob_r.reshape(len(glob_r), 9)).reshape(-1, 3, 3)
+    verts = np.einsum("vij,vj->vi", blended, x0) + m.weights @ glob_t
     joints_posed = np.einsum("gij,gj->gi", glob_r, joints) + glob_t
-    return _Posed(verts, weighted, glob_r, glob_t, joints_posed, joints,
+    return _Posed(verts, x0, blended, glob_r, glob_t, joints_posed, joints,
                   vertex_normals(verts, m.faces, m.vertex_faces))
 
 
 def _posed_subset(m: FitModel, s: _State, index: np.ndarray) -> np.ndarray:
     """Posed positions of the model vertices `index` (no normals: a cheap `_evaluate` for scoring)."""
-    x0 = m.space.mean[index] + m.basis[index] @ s.betas
+    x0 = m.mean[index] + m.basis[index] @ s.betas
     glob_r, glob_t = _chain(m, s.rot, m.joint_mean + m.joint_basis @ s.betas, s.transl)
     return np.einsum("vg,gvi->vi", m.weights[index], x0 @ glob_r.transpose(0, 2, 1) + glob_t[:, None])
 

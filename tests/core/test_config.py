@@ -50,16 +50,23 @@ class TestBlissConfig:
     def test_digest_of_the_default_settings_is_stable(self):
         """Digests key every stored result. A round recorded before the final fit existed (no `final_fit` in
         its round.json) ran without it, and without the cap on g's shape steps: it keeps the digest it had; the
-        default settings now include both."""
+        default settings now include both, and g's coarse stage at a subset of the model's vertices."""
         old = {k: v for k, v in BlissConfig().to_dict().items() if k != "final_fit"}
-        old["fit"] = {k: v for k, v in old["fit"].items() if k != "max_shape_step"}
+        old["fit"] = {k: v for k, v in old["fit"].items() if k not in ("max_shape_step", "coarse_vertices")}
         assert BlissConfig.recorded(old).digest() == "f688f7f2c375a4a0"
         assert BlissConfig.recorded(dict(old, deformer="none")).digest() == "a16ceb4d8c4ab4af"
         assert BlissConfig.recorded(dict(old, deformer="edge")).digest() == "46aed390207a5e34"
         assert BlissConfig.recorded(dict(old, k=8, deformer="none")).digest() == "350b254bf6143614"
         assert not BlissConfig.recorded(old).final_fit.enabled
-        assert BlissConfig().digest() == "ce9a0b1516733681"
-        assert BlissConfig(deformer="none").digest() == "dddc065b5f5ab9c8"
+        # a round recorded with the first final fit (3 alternations, 10,000 points) and g's coarse stage at every
+        # vertex (no `coarse_vertices` then) keeps its digest too
+        first = BlissConfig().to_dict()
+        first["final_fit"] = dict(first["final_fit"], alternations=3, points=10000)
+        first["fit"] = {k: v for k, v in first["fit"].items() if k != "coarse_vertices"}
+        assert BlissConfig.recorded(first).digest() == "ce9a0b1516733681"
+        assert BlissConfig.recorded(first).fit.coarse_vertices is None
+        assert BlissConfig().digest() == "2422f04f91778bad"
+        assert BlissConfig(deformer="none").digest() == "851ea721649a9136"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

@@ -4,12 +4,14 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from bliss_core import skinning
 from bliss_core.chamfer import ScanIndex
-from bliss_core.errors import ScanError, TemplateError
+from bliss_core.errors import ConfigError, ScanError, TemplateError
 from bliss_core.fit import FitConfig, FitModel, project_scan
-from bliss_core.fit_model import FIT_BONES, subtree_sums
+from bliss_core.fit_energy import _vertex_rows
+from bliss_core.fit_model import FIT_BONES, _evaluate, _State, subtree_sums
 from bliss_core.fit_start import facing_candidates
 from bliss_core.metrics import v2v_cm
 from bliss_core.scanner import scan_mesh
@@ -207,3 +209,17 @@ def test_tall_and_short_bodies_from_another_layout_are_fitted(template, model, t
     assert result.converged and result.fit_chamfer_mm < 15.0
     assert abs(fitted_height - height) < 0.03
     assert error.mean() < 3.0 and error[arms].mean() < 5.0 and error[legs].mean() < 5.0
+
+
+def test_the_energy_at_a_subset_of_the_vertices_is_the_whole_models_at_them(model):
+    """g's coarse stage linearizes at `coarse_vertices` of the model: its Jacobian rows must be the full model's
+    rows of those vertices."""
+    rng = np.random.default_rng(0)
+    rot = model.a_pose_rot @ Rotation.from_rotvec(rng.normal(0, 0.1, (len(model.bones), 3))).as_matrix()
+    state = _State(rot, np.array([0.01, 0.02, 0.9]), rng.normal(0, 0.5, model.space.n_components))
+    posed = _evaluate(model, state)
+    index = np.sort(rng.choice(model.template.n_verts, 500, replace=False))
+    np.testing.assert_allclose(_vertex_rows(model.of_vertices(index), posed.of_vertices(index)),
+                               _vertex_rows(model, posed)[index], atol=1e-12)
+    with pytest.raises(ConfigError, match="coarse_vertices"):
+        FitConfig(coarse_vertices=0)

@@ -2,7 +2,8 @@
 
 g poses the body model of `fit_model` and minimizes the energy of `fit_energy` by Levenberg-Marquardt with an
 analytic Jacobian and correspondences recomputed every iteration, on a coarse then a fine scan subset
-(`_iterate`), with the settings of `FitConfig` (`fit_config`). The facing direction is unknown: both
+(`_iterate`; the coarse stage's energy at a subset of the model's vertices too, the fine stage's at all of
+them and against the whole scan), with the settings of `FitConfig` (`fit_config`). The facing direction is unknown: both
 candidates of `fit_start` are iterated briefly from their searched starts, and the better one is continued.
 The first (rigid) iterations move the body as a whole only, and beta steps are capped, so that an early
 misalignment is not absorbed by the shape.
@@ -163,5 +164,6 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None,
     x0 = model.mean + model.basis @ s.betas
     yaw = float(np.degrees(Rotation.from_matrix(s.rot[0]).as_euler("zyx")[0]))
     return FitResult(betas=s.betas, pose=pose, translation=s.transl.copy(), x0=x0, posed=posed.verts,
-                     fit_chamfer_mm=float(score.chamfer_mm), iterations=n_facing + cfg.coarse_iterations + cfg.fine_iterations,
+                     fit_chamfer_mm=float(score.chamfer_mm),
+                     iterations=n_facing + cfg.coarse_iterations + cfg.fine_iterations,
                      converged=bool(ok), seconds=time.perf_counter() - t0, yaw_deg=yaw, message=message)

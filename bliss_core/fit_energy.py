@@ -1,7 +1,7 @@
 """The energy that g minimizes and its Gauss-Newton normal equations at a state (`_linearize`).
 
 Energy, minimized by Levenberg-Marquardt (`fit._iterate`) with an analytic Jacobian and correspondences
-recomputed every iteration (`_match`; coarse-to-fine scan subsets, `_Stage`):
+recomputed every iteration (`_match`; coarse-to-fine subsets of the scan and of the model's vertices, `_Stage`):
   - model -> scan: point-to-plane residuals n_v . (v - s_nn(v)) for model vertices within a trust radius of
     the scan (annealed); vertices the scanner could not see (holes) carry no penalty;
   - scan -> model: point-to-plane residuals n_v(s) . (v(s) - s) for scan points, robust (Geman-McClure), which

@@ -58,10 +58,10 @@ class TestBlissConfig:
         assert BlissConfig.recorded(dict(old, deformer="edge")).digest() == "46aed390207a5e34"
         assert BlissConfig.recorded(dict(old, k=8, deformer="none")).digest() == "350b254bf6143614"
         assert not BlissConfig.recorded(old).final_fit.enabled
-        # a round recorded with the first final fit (3 alternations, 10,000 points) and g's coarse stage at every
+        # a round recorded with the first final fit (3 alternations of 4 x 4 solves) and g's coarse stage at every
         # vertex (no `coarse_vertices` then) keeps its digest too
         first = BlissConfig().to_dict()
-        first["final_fit"] = dict(first["final_fit"], alternations=3, points=10000)
+        first["final_fit"] = dict(first["final_fit"], alternations=3, offset_iterations=4, solves_per_match=4)
         first["fit"] = {k: v for k, v in first["fit"].items() if k != "coarse_vertices"}
         assert BlissConfig.recorded(first).digest() == "ce9a0b1516733681"
         assert BlissConfig.recorded(first).fit.coarse_vertices is None

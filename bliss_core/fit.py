@@ -120,7 +120,6 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None,
     """g(S): fit pose and whitened shape coefficients to scan points (P, 3) in the pipeline frame
     (metres, z up, on the floor z=0). `index` (a `ScanIndex` of the same points) may be passed to share its
     KD-tree with later stages. Deterministic for the same inputs."""
-
     t0 = time.perf_counter()
     cfg = config or model.config
     scan = _check_scan(points)

@@ -152,11 +152,14 @@ class BlissConfig:
 
     @classmethod
     def recorded(cls, data: Mapping[str, Any]) -> "BlissConfig":
-        """The config a round recorded (round.json): one written before the final fit existed (no `final_fit`
-        entry) ran without it, before g capped its shape steps (no `fit.max_shape_step`) without a cap, and before
-        g's coarse stage used a subset of the model (no `fit.coarse_vertices`) with every vertex."""
+        """The config a round recorded (round.json), read as the version that wrote it ran: without a `final_fit`
+        entry, no final fit; without `final_fit.passes`, one pass; without `fit.max_shape_step`, no cap on g's
+        shape steps; without `fit.coarse_vertices`, g's coarse stage at every vertex."""
         data = dict(data)
         data.setdefault("final_fit", {"enabled": False})
+        if isinstance(data["final_fit"], Mapping):
+            data["final_fit"] = dict(data["final_fit"])
+            data["final_fit"].setdefault("passes", 1)  # the final fit ran one pass before it had more
         if isinstance(data.get("fit"), Mapping):
             data["fit"] = dict(data["fit"])
             data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
@@ -191,6 +194,8 @@ class BlissConfig:
         data["njf"].pop("device", None)
         if not data["final_fit"]["enabled"]:
             del data["final_fit"]  # as versions before the final fit hashed it
+        elif data["final_fit"]["passes"] == 1:  # one pass: as versions before `passes` hashed it
+            del data["final_fit"]["passes"], data["final_fit"]["restart_shape_prior"]
         if data["fit"]["max_shape_step"] is None:
             del data["fit"]["max_shape_step"]  # likewise before the cap on g's shape steps
         if data["fit"]["coarse_vertices"] is None:

@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation
 from bliss_core import fit, fit_energy, fit_model, poisson
 from bliss_core.chamfer import ScanIndex
 from bliss_core.errors import ConfigError
+from bliss_core.shape_space import project, reconstruct
 
 __all__ = ["FinalFitConfig", "FinalFitResult", "OffsetSolver", "final_fit", "uniform_laplacian"]
 
@@ -54,8 +55,9 @@ class FinalFitConfig:
 
     enabled: bool = True
     """False: the registration is the deformer's X' as it is (rounds written before this stage existed)."""
-    alternations: int = 4
-    """Offset steps, each after a pose step (a last pose step follows the last offset step)."""
+    alternations: int = 2
+    """Offset steps of each pass, each after a pose step (a last pose step follows the last offset step of the
+    last pass)."""
     pose_iterations: int = 2
     """Levenberg-Marquardt iterations of each pose step."""
     offset_iterations: int = 3
@@ -65,6 +67,13 @@ class FinalFitConfig:
     relaxation: float = 1.6
     """Step of each offset solve towards its solution, (0, 2): above 1 (over-relaxation) speeds up the slow
     build-up of smooth offsets (stretches) over the solves."""
+    passes: int = 2
+    """Fits in sequence. Each after the first goes on from where the last ended, its shape split anew into the
+    space's projection of it and offsets D from that projection: D's smoothness and size are then measured from
+    a shape of the space, not from the deformer's X' (whose detail the first pass keeps where the scan says
+    nothing), and the betas' steps are held (`restart_shape_prior`)."""
+    restart_shape_prior: float = 30.0
+    """Shape prior (on the betas' change) of the passes after the first, relative to g's fine-stage one."""
     fit_betas: bool = True
     """Let the space's shape coefficients move with the pose (else the pose steps fit only the pose)."""
     laplacian_weight: float = 300.0
@@ -80,13 +89,15 @@ class FinalFitConfig:
     def __post_init__(self):
         if not isinstance(self.enabled, bool):
             raise ConfigError(f"final fit config: enabled must be true or false, got {self.enabled!r}")
+        if not isinstance(self.passes, int) or self.passes < 1:
+            raise ConfigError(f"final fit config: passes must be a positive integer, got {self.passes!r}")
         for name in ("alternations", "pose_iterations", "offset_iterations", "solves_per_match", "points"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ConfigError(f"final fit config: {name} must be a non-negative integer, got "
                                   f"{getattr(self, name)!r}")
         if not 0 < self.relaxation < 2:
             raise ConfigError(f"final fit config: relaxation must be in (0, 2), got {self.relaxation!r}")
-        for name in ("laplacian_weight", "offset_weight", "radius"):
+        for name in ("laplacian_weight", "offset_weight", "radius", "restart_shape_prior"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"final fit config: {name} must be > 0, got {getattr(self, name)!r}")
 
@@ -201,18 +212,41 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
     fine_cfg = dataclasses.replace(fit_cfg, **{k: getattr(fit_cfg, k) * fit_cfg.fine_prior_scale for k in
                                                ("pose_prior_weight", "upright_prior_weight", "shape_prior_weight")})
     scan = fit._check_scan(points)
-    base = np.asarray(verts, np.float64)
-    if solver is None or solver.key != OffsetSolver.key_of(model.faces, len(base), cfg):
-        solver = OffsetSolver(model.faces, len(base), cfg)
+    start = np.asarray(verts, np.float64)
+    if solver is None or solver.key != OffsetSolver.key_of(model.faces, len(start), cfg):
+        solver = OffsetSolver(model.faces, len(start), cfg)
     rng = np.random.default_rng(cfg.seed)
     subset = scan[rng.choice(len(scan), min(cfg.points, len(scan)), replace=False)]
     stage = fit_energy._Stage.of_index(subset, index if index is not None else ScanIndex(scan))
-    offsets = np.zeros_like(base)
-    m = _at_shape(model, base, cfg.fit_betas)
     state = _state_of(model, pose, np.zeros(model.space.n_components))
+    final, offsets = _fit_pass(model, start, np.zeros_like(start), state, stage, subset, solver, cfg, fine_cfg,
+                               cfg.passes == 1)
+    betas = state.betas.copy()
+    held = dataclasses.replace(fine_cfg, shape_prior_weight=fine_cfg.shape_prior_weight * cfg.restart_shape_prior)
+    for later in range(1, cfg.passes):
+        # the same shape, split anew: its projection on the space, and offsets from it
+        base = reconstruct(model.space, project(model.space, final))
+        state.betas = np.zeros(model.space.n_components)
+        final, _ = _fit_pass(model, base, final - base, state, stage, subset, solver, cfg, held,
+                             later == cfg.passes - 1)
+    if cfg.passes > 1:  # X = X' + B beta + D: beta the change of the space's coefficients, D what they miss
+        betas = project(model.space, final) - project(model.space, start)
+        offsets = final - start - model.basis @ betas
+    posed = fit_model._evaluate(_at_shape(model, final, False), state).verts
+    return FinalFitResult(verts=final, pose=_pose_of(model, state), posed=posed, offsets=offsets,
+                          betas=betas, seconds=time.perf_counter() - t0)
+
+
+def _fit_pass(model, base, offsets, state, stage, subset, solver, cfg, fine_cfg, last: bool):
+    """One pass of the final fit (module doc) from canonical `base` + `offsets` (V, 3 each) and `state` (updated
+    in place: pose, and betas relative to `base` + `offsets`, held by `fine_cfg`'s shape prior); returns the shape
+    base + D + B beta and the offsets D. A pass that is not the `last` ends with its last offset step (the next
+    pass starts with a pose step)."""
+    m = _at_shape(model, base + offsets, cfg.fit_betas)
     for step in range(cfg.alternations + 1):
-        if cfg.pose_iterations:
-            state, _, _, _ = fit._iterate(m, state, stage, [cfg.radius] * cfg.pose_iterations, fine_cfg)
+        if cfg.pose_iterations and (last or step < cfg.alternations):
+            new, _, _, _ = fit._iterate(m, state, stage, [cfg.radius] * cfg.pose_iterations, fine_cfg)
+            state.rot, state.transl, state.betas = new.rot, new.transl, new.betas
         if step == cfg.alternations:
             break
         # offsets at the current pose, the betas folded into the shape they act on; the bones' transforms stay
@@ -232,7 +266,4 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
                                                       cfg, fine_cfg))
                 offsets = offsets + cfg.relaxation * (solved - offsets)
         m = _at_shape(model, base + offsets, cfg.fit_betas)
-    final = base + offsets + m.basis @ state.betas
-    posed = fit_model._evaluate(_at_shape(model, final, False), state).verts
-    return FinalFitResult(verts=final, pose=_pose_of(model, state), posed=posed, offsets=offsets,
-                          betas=state.betas.copy(), seconds=time.perf_counter() - t0)
+    return base + offsets + m.basis @ state.betas, offsets

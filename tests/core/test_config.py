@@ -58,15 +58,18 @@ class TestBlissConfig:
         assert BlissConfig.recorded(dict(old, deformer="edge")).digest() == "46aed390207a5e34"
         assert BlissConfig.recorded(dict(old, k=8, deformer="none")).digest() == "350b254bf6143614"
         assert not BlissConfig.recorded(old).final_fit.enabled
-        # a round recorded with the first final fit (3 alternations of 4 x 4 solves) and g's coarse stage at every
-        # vertex (no `coarse_vertices` then) keeps its digest too
+        # a round recorded with the first final fit (one pass of 3 alternations of 4 x 4 solves; no `passes` then)
+        # and g's coarse stage at every vertex (no `coarse_vertices` then) keeps its digest too
         first = BlissConfig().to_dict()
-        first["final_fit"] = dict(first["final_fit"], alternations=3, offset_iterations=4, solves_per_match=4)
+        first["final_fit"] = {k: v for k, v in dict(first["final_fit"], alternations=3, offset_iterations=4,
+                                                    solves_per_match=4).items()
+                              if k not in ("passes", "restart_shape_prior")}
         first["fit"] = {k: v for k, v in first["fit"].items() if k != "coarse_vertices"}
         assert BlissConfig.recorded(first).digest() == "ce9a0b1516733681"
         assert BlissConfig.recorded(first).fit.coarse_vertices is None
-        assert BlissConfig().digest() == "2422f04f91778bad"
-        assert BlissConfig(deformer="none").digest() == "851ea721649a9136"
+        assert BlissConfig.recorded(first).final_fit.passes == 1
+        assert BlissConfig().digest() == "2fb208d6315abb03"
+        assert BlissConfig(deformer="none").digest() == "fdda4ba25a5732a3"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

@@ -129,8 +129,31 @@ def test_deterministic(template, space, model):
     assert np.array_equal(a.verts, b.verts) and np.array_equal(a.pose, b.pose)
 
 
+def test_a_second_pass_drops_detail_the_scan_does_not_support(template, space, model):
+    """A start X' with detail the scan cannot see (per-vertex sliding along the surface, as a deformer may add):
+    one pass keeps it (its offsets are smooth relative to X'); a second pass measures the offsets from the
+    space's projection of the first pass's shape, so they drop it. X = X' + B beta + D holds either way."""
+    rng = np.random.default_rng(8)
+    truth = reconstruct(space, rng.normal(0, 0.7, space.n_components))
+    posed, pose = posed_body(template, truth, 8)
+    normals = vertex_normals(truth, template.faces)
+    sliding = rng.normal(0, 0.006, truth.shape)
+    start = truth + sliding - np.einsum("vi,vi->v", sliding, normals)[:, None] * normals  # tangential only
+    points = scan_of(template, posed, 8)
+    one = final_fit(model, start, pose, points, FinalFitConfig(passes=1, alternations=4))
+    two = final_fit(model, start, pose, points, FinalFitConfig(passes=2, alternations=2))
+    print(f"centred v2v: start {v2v_centred_cm(start, truth):.3f}, one pass {v2v_centred_cm(one.verts, truth):.3f}, "
+          f"two {v2v_centred_cm(two.verts, truth):.3f} cm; posed {v2v_cm(one.posed, posed):.3f} / "
+          f"{v2v_cm(two.posed, posed):.3f} cm")
+    assert v2v_centred_cm(two.verts, truth) < 0.7 * v2v_centred_cm(one.verts, truth)
+    assert v2v_cm(two.posed, posed) < v2v_cm(one.posed, posed)
+    for result in (one, two):
+        assert np.allclose(result.verts, start + result.offsets + model.basis @ result.betas)
+
+
 @pytest.mark.parametrize("change", [dict(alternations=-1), dict(pose_iterations=1.5), dict(laplacian_weight=0),
-                                    dict(radius=-0.01), dict(offset_weight=float("nan"))])
+                                    dict(radius=-0.01), dict(offset_weight=float("nan")), dict(passes=0),
+                                    dict(restart_shape_prior=0.0)])
 def test_bad_settings_are_refused(change):
     with pytest.raises(ConfigError):
         FinalFitConfig(**change)

@@ -24,7 +24,11 @@ D (V, 3) free per-vertex offsets in the canonical pose. It alternates:
    serves every scan and solve. Correspondences are recomputed every `solves_per_match` solves;
    over-relaxation speeds up the build-up.
 
-A last pose step fits the pose to the shape that is returned.
+A last pose step fits the pose to the shape that is returned. The alternation runs in `passes`: a pass after
+the first goes on from the last one's shape X, split anew as X = P + D with P its orthogonal projection on the
+space, so that the offsets' smoothness and size are measured from a shape of the space instead of from X'
+(whose detail, e.g. a deformer's sliding, the first pass keeps wherever the scan says nothing), and with the
+betas' steps held by a stronger prior.
 
 Dimension letters: V vertices, P scan points, G optimized bone groups, K components.
 """

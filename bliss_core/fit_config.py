@@ -16,7 +16,7 @@ class FitConfig:
 
     coarse_points: int = 3000  # scan points used in the first iterations (and the facing search)
     fine_points: int = 10000  # scan points used afterwards
-    coarse_vertices: int | None = 1500  # model vertices in the coarse stage's energy (a deterministic subset);
+    coarse_vertices: int | None = 2500  # model vertices in the coarse stage's energy (a deterministic subset);
     # None: all (as rounds recorded before it ran)
     facing_iterations: int = 6  # coarse iterations run from each facing candidate before one is chosen
     coarse_iterations: int = 16  # iterations on the coarse scan subset, the facing ones included

@@ -68,8 +68,8 @@ class TestBlissConfig:
         assert BlissConfig.recorded(first).digest() == "ce9a0b1516733681"
         assert BlissConfig.recorded(first).fit.coarse_vertices is None
         assert BlissConfig.recorded(first).final_fit.passes == 1
-        assert BlissConfig().digest() == "2fb208d6315abb03"
-        assert BlissConfig(deformer="none").digest() == "fdda4ba25a5732a3"
+        assert BlissConfig().digest() == "a004a8bc9070ceb9"
+        assert BlissConfig(deformer="none").digest() == "0fbbf4cb179debdb"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

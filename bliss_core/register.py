@@ -34,7 +34,7 @@ from bliss_core.subsample import subsample_points
 from bliss_core.template import Template
 
 __all__ = ["ScanRegistration", "deform_pair", "evaluate_registration", "pose_registration", "register_points",
-           "score_registration"]
+           "scan_index", "score_registration"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,12 +61,13 @@ def pose_registration(template: Template, verts: np.ndarray, pose: np.ndarray) -
     return skinning.pose_verts(verts, pose, template.weights, template.joint_regressor, template.parents)
 
 
-def register_points(model: RoundModel, points) -> ScanRegistration:
+def register_points(model: RoundModel, points, index: ScanIndex | None = None) -> ScanRegistration:
     """Register scan points (P, 3; pipeline frame: metres, z up, floor z=0) with a round's model: g, f, the
-    final fit, posing (module doc, stages 1-4). Raises ScanError for unusable points."""
+    final fit, posing (module doc, stages 1-4). `index` may be passed (`scan_index(points)`) to share the scan's
+    KD-tree with the score. Raises ScanError for unusable points."""
     t0 = time.perf_counter()
     points = np.asarray(subsample_points(points), dtype=np.float64)  # bounded time and memory, any scan size
-    index = ScanIndex(points)  # one KD-tree of the scan for g and the final fit
+    index = index if index is not None else ScanIndex(points)  # one KD-tree of the scan for g and the final fit
     fit = project_scan(model.fit_model, points, index=index)  # 1. g
     t1 = time.perf_counter()
     fit_pose = np.asarray(fit.pose, dtype=np.float64)
@@ -86,11 +87,17 @@ def register_points(model: RoundModel, points) -> ScanRegistration:
                             seconds_final_fit=time.perf_counter() - t2)
 
 
+def scan_index(points) -> ScanIndex:
+    """The KD-tree of the scan points (P, 3) a registration is made from (at most MAX_REGISTRATION_POINTS)."""
+    return ScanIndex(np.asarray(subsample_points(points), dtype=np.float64))
+
+
 def score_registration(posed, points, *, trim_fraction: float = 0.0, threads: int | None = None) -> float:
-    """D(S): two-sided Chamfer (mm) of a posed registration (V, 3) to the scan points (P, 3), both metres;
-    `trim_fraction` in [0, 1) of the scan points farthest from the registration left out."""
-    points = subsample_points(points)  # the points the registration was made from
-    return float(chamfer(posed, ScanIndex(points), trim_fraction=trim_fraction, threads=threads).chamfer_mm)
+    """D(S): two-sided Chamfer (mm) of a posed registration (V, 3) to the scan points (P, 3; or their
+    `scan_index`), both metres; `trim_fraction` in [0, 1) of the scan points farthest from the registration
+    left out."""
+    index = points if isinstance(points, ScanIndex) else scan_index(points)  # the points registered
+    return float(chamfer(posed, index, trim_fraction=trim_fraction, threads=threads).chamfer_mm)
 
 
 def deform_pair(fit_model: FitModel, points) -> tuple[np.ndarray, np.ndarray, Any]:

@@ -23,7 +23,7 @@ from bliss_core import tables
 from bliss_core.chamfer import kdtree_threads
 from bliss_core.errors import BlissError
 from bliss_core.models import ModelCache
-from bliss_core.register import deform_pair, evaluate_registration, register_points, score_registration
+from bliss_core.register import deform_pair, evaluate_registration, register_points, scan_index, score_registration
 from bliss_core.report import write_mesh_ply
 from bliss_core.round_store import (RoundPaths, load_candidate, round_config, save_npz, sha256_arrays,
                                     stored_model)
@@ -164,8 +164,9 @@ def score_scan(ws, number: int, registration: dict, *, log=None) -> dict:
 def _register_and_score(model, points, cfg):
     """(ScanRegistration, D(S) in mm) of scan points with a round's model and settings."""
     with kdtree_threads(cfg.torch_threads):
-        reg = register_points(model, points)
-        return reg, score_registration(reg.posed, points, trim_fraction=cfg.chamfer_trim_fraction,
+        index = scan_index(points)  # one KD-tree of the scan for g, the final fit and the score
+        reg = register_points(model, points, index)
+        return reg, score_registration(reg.posed, index, trim_fraction=cfg.chamfer_trim_fraction,
                                        threads=cfg.torch_threads)
 
 

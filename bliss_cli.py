@@ -163,7 +163,7 @@ def _load_config(args):
             raise ConfigError(f"config file {path} is not valid {'YAML' if path.suffix.lower() in ('.yaml', '.yml') else 'JSON'}: {exc}") from None
         if not isinstance(data, dict):
             raise ConfigError(f"config file {path} must hold a mapping of settings")
-    flags = dict(k=args.k, max_workers=args.workers, threshold_ceiling_mm=args.ceiling_mm, rounds=args.rounds)
+    flags = dict(k=args.k, k_max=args.k_max, max_workers=args.workers, threshold_ceiling_mm=args.ceiling_mm, rounds=args.rounds)
     data.update({k: v for k, v in flags.items() if v is not None})
     if getattr(args, "deformer", None):
         data["deformer"] = args.deformer
@@ -205,8 +205,8 @@ def _print_rounds(ws) -> None:
     if rows.empty:
         print("no round yet (run `bliss bootstrap WORKSPACE`)")
         return
-    cols = ["round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm", "v2v_centred_cm",
-            "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "seconds_total"]
+    cols = ["round", "n_pca", "k", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm", "v2v_centred_cm",
+            "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "score_spearman", "seconds_total"]
     print(rows[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}"))
 
 
@@ -456,6 +456,8 @@ def _config_flags(q) -> None:
     q.add_argument("--config", help="settings file (JSON or YAML) of a BlissConfig: k, fit, njf, deformer, "
                                     "threshold_ceiling_mm, max_workers, ...; flags below override it")
     q.add_argument("--k", type=int, help="PCA components (default 11)")
+    q.add_argument("--k-max", type=int, help="let the space grow with R_PCA: min(K_MAX, max(k, |R_PCA| // 2)) "
+                   "components per round (default: k fixed, as the paper)")
     q.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
     q.add_argument("--ceiling-mm", type=float, help="absolute cap of the acceptance threshold, mm (default 20)")
     q.add_argument("--njf-epochs", type=int, help="training epochs of the deformation model per round")

@@ -1,11 +1,14 @@
 """Error decomposition of the per-scan path, stage by stage, against the synthetic ground truth (one thread).
 
     .venv/bin/python -m benchmarks.bm_decompose [--workspace data/demo] [--scans N] [--no-oracles]
-                                                [--final-from g,f] [--final NAME=VALUE ...] [--json OUT]
+                                                [--final-from g,f] [--final NAME=VALUE ...] [--fit NAME=VALUE ...]
+                                                [--k K] [--pca-truths N] [--no-f] [--json OUT]
 
 Round 1 conditions: the shape space is a PCA (k = 11) of the `registered_pca` manual registrations, f (pose
 correction + network) is trained on the `registered_deform` pairs from g(S) exactly as a round does (cached
-under data/benchmarks/decompose/, keyed by its inputs), and the `eval` scans are registered. Per stage:
+under data/benchmarks/decompose/, keyed by its inputs), and the `eval` scans are registered. `--k` and
+`--pca-truths N` (a space of N truths: the registered_pca ones, then unregistered ones) measure larger spaces;
+`--no-f` skips f (and its training). Per stage:
 
 - floor: the true canonical body projected orthogonally onto the space (what no fit in the space can beat);
 - g: X0, posed with g's pose; f: X', posed with the registration's pose (what the round wrote before the final
@@ -96,7 +99,13 @@ def main() -> None:
     p.add_argument("--no-oracles", action="store_true", help="skip the two pose-only oracle fits")
     p.add_argument("--final", action="append", default=[], metavar="NAME=VALUE",
                    help="override a FinalFitConfig setting (a Python literal), e.g. --final laplacian_weight=10")
+    p.add_argument("--fit", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a FitConfig setting of g (a Python literal), e.g. --fit tangential_weight=0.1")
     p.add_argument("--final-from", default="g,f", help="inputs of the final fit: g (X0), f (X'), or both")
+    p.add_argument("--k", type=int, help="components of the space (default: the config's k)")
+    p.add_argument("--pca-truths", type=int, help="build the space from this many non-eval truths (registered_pca "
+                   "first, then unregistered ones) instead of the registered_pca registrations")
+    p.add_argument("--no-f", action="store_true", help="skip f (no training); the final fit runs after g")
     p.add_argument("--json", type=Path, help="also write the per-scan figures here")
     args = p.parse_args()
     import torch
@@ -104,7 +113,7 @@ def main() -> None:
     from bliss_core import poisson
     from bliss_core.chamfer import ScanIndex, chamfer
     from bliss_core.config import BlissConfig
-    from bliss_core.deformers import NJFDeformer
+    from bliss_core.deformers import NJFDeformer, NoDeformer
     from bliss_core.fit import FitModel
     from bliss_core.models import RoundModel
     from bliss_core.register import pose_registration, register_points
@@ -119,19 +128,32 @@ def main() -> None:
     regs = tables.read_table(ws.table_path("registrations"), tables.REGISTRATIONS)
     manual = regs[regs.source == "manual"].set_index("scan_id")
     pca_ids = sorted(scans.scan_id[(scans.split == "registered_pca") & (scans.status == "ok")])
-    cfg = BlissConfig()
-    space = fit_shape_space(tables.stack_verts(manual.loc[pca_ids, "verts"]).astype(np.float64), k=cfg.k)
+    cfg = BlissConfig() if args.k is None else BlissConfig(k=args.k)
+    fit_overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.fit)}
+    cfg = cfg.replace(fit=dataclasses.replace(cfg.fit, **fit_overrides))
+    shapes = tables.stack_verts(manual.loc[pca_ids, "verts"]).astype(np.float64)
+    if args.pca_truths:
+        more = sorted(scans.scan_id[(scans.split == "unregistered") & (scans.status == "ok")])
+        extra = [load_truth(ws.truth_dir / f"{i}.npz")["canonical_verts"] for i in more[: args.pca_truths - len(shapes)]]
+        shapes = np.concatenate([shapes, np.asarray(extra, np.float64)])[: args.pca_truths]
+        pca_ids = list(pca_ids) + more[: len(shapes) - len(pca_ids)]
+    space = fit_shape_space(shapes, k=cfg.k)
     fit_model = FitModel(template, space, cfg.fit)
     system = poisson.poisson_system(template.verts, template.faces)
     cache = PROJECT / "data" / "benchmarks" / "decompose"
     cache.mkdir(parents=True, exist_ok=True)
-    njf_model, how = train_f(ws, system, fit_model, cfg, cache)
+    if args.no_f:
+        cfg = dataclasses.replace(cfg, deformer="none")
+        njf_model, how = None, "skipped (--no-f)"
+    else:
+        njf_model, how = train_f(ws, system, fit_model, cfg, cache)
     # g and f as a round runs them; the final fit is run here, from either
-    round_model = RoundModel(template, fit_model, NJFDeformer(system, njf_model, None), None, cfg, "bm_decompose")
+    round_model = RoundModel(template, fit_model, NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None),
+                             None, cfg, "bm_decompose")
     regions = metrics.body_regions(template.bone_names, template.weights)
     solver = OffsetSolver(template.faces, template.n_verts, final_cfg)
     print("# machine:", machine(), "; threads: 1")
-    print(f"# {args.workspace}: PCA k = {cfg.k} of {len(pca_ids)} registered_pca registrations; f {how}; "
+    print(f"# {args.workspace}: PCA k = {cfg.k} of {len(pca_ids)} shapes; f {how}; "
           f"final fit {final_cfg}")
 
     rows = []

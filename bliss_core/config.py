@@ -45,6 +45,10 @@ class BlissConfig:
 
     k: int = 11
     """Number of PCA components of the shape space B_PCA (the paper: 11). Needs k + 1 registrations."""
+    k_max: int | None = None
+    """None: every round's space has k components (the paper). A number: the space grows with R_PCA, a round
+    with n registrations using min(k_max, max(k, n // 2)) components (`components_for`): a larger space is only
+    worth having with components to express it (docs/BENCHMARKS.md, "A space that grows")."""
     fit: FitConfig = field(default_factory=FitConfig)
     """Settings of the projection g(S) (pose + shape fit)."""
     njf: NJFConfig = field(default_factory=NJFConfig)
@@ -79,6 +83,8 @@ class BlissConfig:
     def __post_init__(self):
         if not is_int(self.k) or self.k < 1:
             raise ConfigError(f"k (PCA components) must be a positive integer, got {self.k!r}")
+        if self.k_max is not None and (not is_int(self.k_max) or self.k_max < self.k):
+            raise ConfigError(f"k_max must be null (k fixed) or an integer >= k = {self.k}, got {self.k_max!r}")
         if not isinstance(self.fit, FitConfig):
             raise ConfigError(f"fit must be a FitConfig, got {type(self.fit).__name__}")
         if not isinstance(self.njf, NJFConfig):
@@ -182,6 +188,12 @@ class BlissConfig:
             raise ConfigError(f"configuration must be a mapping of settings, got {type(config).__name__}")
         return cls.from_dict(config)
 
+    def components_for(self, n_registrations: int) -> int:
+        """Components of the shape space of a round whose R_PCA has `n_registrations` (see `k_max`)."""
+        if self.k_max is None:
+            return self.k
+        return min(self.k_max, max(self.k, n_registrations // 2))
+
     def replace(self, **changes) -> "BlissConfig":
         return dataclasses.replace(self, **changes)
 
@@ -196,6 +208,8 @@ class BlissConfig:
             del data["final_fit"]  # as versions before the final fit hashed it
         elif data["final_fit"]["passes"] == 1:  # one pass: as versions before `passes` hashed it
             del data["final_fit"]["passes"], data["final_fit"]["restart_shape_prior"]
+        if data["k_max"] is None:
+            del data["k_max"]  # k fixed: as versions before a growing space hashed it
         if data["fit"]["max_shape_step"] is None:
             del data["fit"]["max_shape_step"]  # likewise before the cap on g's shape steps
         if data["fit"]["coarse_vertices"] is None:

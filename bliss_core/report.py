@@ -233,6 +233,10 @@ def _fmt(v, unit: str) -> str:
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f} {unit}"
 
 
+def _fmt_rho(v) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:+.2f}"
+
+
 def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Sequence[Mapping],
                        model_version: str) -> tuple[str, list[tuple[str, bytes]]]:
     """reports/round-NNN.md and its histograms (PNG) for a committed round of workspace `ws`: its `rounds` row,
@@ -258,7 +262,7 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
     body = "\n".join([
         f"# BLiSS round {number}",
         "",
-        f"- shape space built from **{row['n_pca']}** registrations; deformation model from {row['n_deform']} pairs",
+        f"- shape space of {row.get('k')} components built from **{row['n_pca']}** registrations; deformation model from {row['n_deform']} pairs",
         f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
         f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = best {_fmt(th['min_mm'], 'mm')} + spread "
         f"{_fmt(th['std_mm'], 'mm')}{cap}",
@@ -266,6 +270,9 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
         f"{_fmt(row['v2v_centred_cm'], 'cm')}; posed registration in the scan's frame "
         f"{_fmt(row['posed_v2v_cm'], 'cm')}; raw canonical {_fmt(row['v2v_pca_cm'], 'cm')} / {_fmt(row['v2v_cm'], 'cm')}"
         + (f" over {len(evals)} scans" if len(evals) else ""),
+        f"- how the score ranks registrations by their true error (Spearman of the score with the centred v2v "
+        f"over the held-out scans): {_fmt_rho(row.get('score_spearman'))}; g's fit Chamfer "
+        f"{_fmt_rho(row.get('fit_score_spearman'))}",
         f"- model version `{model_version}`",
         f"- seconds: PCA {row['seconds_pca']:.1f}, deformation {row['seconds_deform']:.1f}, registering "
         f"{row['seconds_register']:.1f}, total {row['seconds_total']:.1f}",

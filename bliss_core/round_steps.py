@@ -92,7 +92,8 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
     if missing:
         raise WorkspaceError(f"round {number}: no registration for {missing[:5]} in {ws.table_path('registrations')}")
     verts = tables.stack_verts(by_id.loc[list(r_pca), "verts"])  # (N, V, 3)
-    inputs = dict(ids=sha256_arrays(np.array(list(r_pca))), verts=sha256_arrays(verts), k=cfg.k)
+    k = cfg.components_for(len(r_pca))
+    inputs = dict(ids=sha256_arrays(np.array(list(r_pca))), verts=sha256_arrays(verts), k=k)
     old = read_json(paths.pca_info)
     if old and old.get("inputs") == inputs and paths.pca.is_file():
         try:
@@ -101,7 +102,7 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
                 return dict(old, reused=True, seconds=time.perf_counter() - t0)
         except (OSError, ValueError):
             pass  # unreadable: rebuild below
-    space = fit_shape_space(verts.astype(np.float64), k=cfg.k)
+    space = fit_shape_space(verts.astype(np.float64), k=k)
     save_shape_space(space, paths.pca)
     info = dict(version=space.version, n_train=space.n_train, k=space.n_components, path=str(paths.pca),
                 explained=float(space.explained_variance_ratio.sum()), inputs=inputs)
@@ -221,6 +222,15 @@ def _mean_or_none(values) -> float | None:
     return float(values.mean()) if len(values) else None
 
 
+def score_spearman(evals, score: str, error: str = "v2v_centred_cm") -> float | None:
+    """Spearman rank correlation of column `score` with the true error `error` over evaluation rows (None
+    with fewer than 3 rows that have both, or when either is constant)."""
+    both = evals[[score, error]].dropna()
+    if len(both) < 3 or both[score].nunique() < 2 or both[error].nunique() < 2:
+        return None
+    return float(both[score].corr(both[error], method="spearman"))
+
+
 def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], threshold_info: dict, timings: dict,
                  *, log=None) -> dict:
     """Write the round's results: scores (threshold, accepted), candidates (every registered scan), the
@@ -269,7 +279,10 @@ def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], thresho
     evals = evals[(evals["round"] == number) & (evals["model_version"] == version)]
     evals = evals[evals["scan_id"].isin(plan.get("eval", []))].sort_values("scan_id")
     figures = {name: _mean_or_none(evals[name]) for name in tables.EVAL_SUMMARY}
-    row = dict(round=number, n_pca=len(plan["r_pca"]), n_deform=len(plan["r_deform"]),
+    figures.update(score_spearman=score_spearman(evals, "chamfer_mm"),
+                   fit_score_spearman=score_spearman(evals, "fit_chamfer_mm"))
+    pca = read_json(paths.pca_info) or {}
+    row = dict(round=number, n_pca=len(plan["r_pca"]), k=pca.get("k"), n_deform=len(plan["r_deform"]),
                n_pending=len(plan["pending"]), threshold_mm=th, n_accepted=len(accepted), **figures,
                seconds_pca=float(timings.get("pca", 0.0)), seconds_deform=float(timings.get("deform", 0.0)),
                seconds_register=float(timings.get("register", 0.0)), seconds_total=float(timings.get("total", 0.0)))

@@ -60,6 +60,16 @@ def _round_numbers(ws: Workspace) -> list[int]:
     return sorted(int(p.name) for p in ws.rounds_dir.iterdir() if p.is_dir() and re.fullmatch(r"\d{3,}", p.name))
 
 
+def _pca_info(ws: Workspace, number: int) -> dict:
+    """rounds/NNN/pca.json of a round ({} when absent or unreadable)."""
+    from .round_store import read_json
+
+    try:
+        return read_json(_round_dir(ws, number) / "pca.json") or {}
+    except BlissError:
+        return {}
+
+
 def complete_rounds(ws: Workspace) -> dict[int, dict]:
     """round number -> round.json of every round marked complete (read from the files, not the tables)."""
     from .round_store import read_json
@@ -314,11 +324,13 @@ def _rebuild_rounds(ws, frames, complete):
         if not seconds:
             no_seconds.append(number)
         nan = math.nan
-        rows.append(dict(round=number, n_pca=int(plan.get("n_pca", 0)), n_deform=int(plan.get("n_deform", 0)),
+        pca = _pca_info(ws, number)
+        rows.append(dict(round=number, n_pca=int(plan.get("n_pca", 0)), k=pca.get("k"), n_deform=int(plan.get("n_deform", 0)),
                          n_pending=int(plan.get("n_pending", 0)),
                          threshold_mm=float((info.get("threshold") or {}).get("threshold_mm", nan)),
                          n_accepted=int(info.get("n_accepted", 0)),
-                         **{name: info.get(name) for name in tables.EVAL_SUMMARY},
+                         **{name: info.get(name) for name in tables.EVAL_SUMMARY + ("score_spearman",
+                                                                                    "fit_score_spearman")},
                          **({"v2v_cm": info.get("v2v_deformer_cm", info.get("v2v_njf_cm"))}  # older round.json
                             if info.get("v2v_cm") is None else {}),
                          seconds_pca=float(seconds.get("pca", nan)), seconds_deform=float(seconds.get("deform", nan)),

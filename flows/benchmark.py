@@ -5,6 +5,7 @@ copied; tables copied and, for some arms, re-split), run through the ordinary `b
 each resumes where it stopped; a finished arm (arm.json complete, same settings) is skipped:
 
 - pca_njf: BLiSS PCA + NJF; pca_only: BLiSS PCA only (deformer "none");
+- pca_njf_k_grows: BLiSS PCA + NJF with a space that grows with R_PCA (`BlissConfig.k_max`; beyond the paper);
 - baseline_displacement / baseline_edge: the loop with the non-rigid baselines in place of NJF (BASELINE 1 / 2);
 - full_annotation: every scan but the eval split registered by hand (its ground truth), the unregistered
   ones split evenly between R_PCA and R_DEFORM; one round (the upper bound);
@@ -89,6 +90,7 @@ ARM_TITLES = {
     "baseline_edge": "BASELINE 2 (edge-preserving non-rigid)",
     "pca_only": "BLiSS PCA only",
     "pca_njf": "BLiSS PCA + NJF",
+    "pca_njf_k_grows": "BLiSS PCA + NJF, k growing with R_PCA (k_max 60)",
 }
 
 
@@ -110,6 +112,7 @@ def arms_of(scale: Scale) -> list[Arm]:
     arms = [Arm("pca_njf", "as_is", {}, scale.rounds),  # in the order they run (most needed first)
             Arm("full_annotation", "full", {}, 1),
             Arm("pca_only", "as_is", {"deformer": "none"}, scale.rounds),
+            Arm("pca_njf_k_grows", "as_is", {"k_max": 60}, scale.rounds),
             Arm("baseline_displacement", "as_is", {"deformer": "displacement"}, scale.side_rounds),
             Arm("baseline_edge", "as_is", {"deformer": "edge"}, scale.side_rounds)]
     arms += [Arm(f"label_{round(100 * f)}", "label", {}, scale.side_rounds, f) for f in scale.label_fractions]
@@ -179,7 +182,7 @@ def prepare_arm(workspace: str, arm_dir: str, arm_name: str, setup: str, fractio
         regs = regs[~regs["scan_id"].isin(demote)]
         n_pca = int(((scans["split"] == "registered_pca") & (scans["status"] == "ok")).sum())
         if cfg.k > n_pca - 1:
-            cfg = cfg.replace(k=n_pca - 1)
+            cfg = cfg.replace(k=n_pca - 1, k_max=None if cfg.k_max is None else max(cfg.k_max, n_pca - 1))
     elif setup != "as_is":
         raise ConfigError(f"unknown arm setup {setup!r}")
     tables.write_table(tables.SCANS, scans, ws.table_path("scans"))
@@ -492,8 +495,9 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     # rounds of every arm
     md += ["## Rounds of every arm", "",
            markdown_table(rounds.sort_values(["arm", "round"]).to_dict("records"),
-                          ["arm", "round", "n_pca", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm",
-                           "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "seconds_total"]), ""]
+                          ["arm", "round", "n_pca", "k", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm",
+                           "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "score_spearman",
+                           "seconds_total"]), ""]
 
     # Figure 3
     main = next((a.name for a in done if a.name == "pca_njf"), done[0].name)

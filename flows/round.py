@@ -132,6 +132,7 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: di
     body, images = write_round_report(ws, number, row, th, scores, model["model_version"])
     figures = [
         ("R_PCA size (registrations in the shape space)", row["n_pca"]),
+        ("components of the shape space (k)", row.get("k")),
         ("R_DEFORM size (training pairs of the deformation model)", row["n_deform"]),
         ("pending scans at the start of the round", row["n_pending"]),
         ("scans scored", len(scores)),

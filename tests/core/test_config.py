@@ -25,6 +25,7 @@ class TestBlissConfig:
         {"chamfer_trim_fraction": 1.0}, {"rounds": 0}, {"max_workers": -2}, {"torch_threads": 0},
         {"task_runner": "ray"}, {"use_njf": "yes"}, {"deformer": "cpd"}, {"dask_address": ""}, {"njf": {"epochs": 0}},
         {"fit": {"fine_points": 0}}, {"fit": {"coarse_points": "many"}}, {"colour": "blue"}, {"njf": {"wdth": 3}},
+        {"k_max": 5}, {"k_max": 30.5},
     ])
     def test_bad_values_raise_config_error_naming_the_setting(self, bad):
         with pytest.raises(ConfigError) as err:
@@ -39,6 +40,12 @@ class TestBlissConfig:
         assert base.replace(max_workers=7, rounds=9, task_runner="dask").digest() == base.digest()
         assert base.replace(k=10).digest() != base.digest()
         assert BlissConfig.from_dict({"njf": {"epochs": 5}}).digest() != base.digest()
+
+    def test_a_growing_space_takes_half_the_registrations_between_k_and_k_max(self):
+        assert [BlissConfig().components_for(n) for n in (12, 100, 1000)] == [11, 11, 11]  # the paper: k fixed
+        grows = BlissConfig(k_max=60)
+        assert [grows.components_for(n) for n in (12, 20, 23, 40, 121, 1000)] == [11, 11, 11, 20, 60, 60]
+        assert grows.digest() != BlissConfig().digest()  # and k_max null hashes as before it existed (below)
 
     def test_not_a_mapping_is_refused(self):
         with pytest.raises(ConfigError):

@@ -252,3 +252,15 @@ def test_a_damaged_table_says_what_it_holds_and_points_at_bliss_check(tmp_path, 
     assert "delete it to recompute" not in message and "do not delete it" in message
     assert f"bliss check {tmp_path / 'ws'} --repair" in message
     assert ("NOT recomputable" in message) == (not recomputable)
+
+
+def test_score_spearman_ranks_a_score_against_the_true_error():
+    import pandas as pd
+
+    from bliss_core.round_steps import score_spearman
+
+    evals = pd.DataFrame(dict(chamfer_mm=[1.0, 2.0, 3.0, 4.0], v2v_centred_cm=[0.5, 0.7, 0.6, 2.0]))
+    assert score_spearman(evals, "chamfer_mm") == pytest.approx(0.8)
+    assert score_spearman(evals.assign(chamfer_mm=-evals.chamfer_mm), "chamfer_mm") == pytest.approx(-0.8)
+    assert score_spearman(evals.head(2), "chamfer_mm") is None  # too few to rank
+    assert score_spearman(evals.assign(v2v_centred_cm=None), "chamfer_mm") is None  # no truth

@@ -15,7 +15,8 @@ pytestmark = pytest.mark.usefixtures("prefect_harness")
 FIGURES = ("fig3_histograms.png", "fig3_heatmaps.png", "fig5_shape_modes.png", "label_efficiency.png", "scaling.png")
 TABLES = ("table2.parquet", "rounds.parquet", "evaluations.parquet", "table4_diversity.parquet", "peer.parquet",
           "speed.parquet", "scaling.parquet", "label_efficiency.parquet", "heatmaps.parquet", "targets.parquet")
-ARMS = ("pca_njf", "full_annotation", "pca_only", "baseline_displacement", "baseline_edge", "label_50")
+ARMS = ("pca_njf", "full_annotation", "pca_only", "pca_njf_k_grows", "baseline_displacement", "baseline_edge",
+        "label_50")
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +36,11 @@ def test_every_arm_runs_and_the_report_has_its_sections(benchmarked):
         assert (bench / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     for name in TABLES:
         assert len(pd.read_parquet(bench / name)) > 0, name
+    rounds = pd.read_parquet(bench / "rounds.parquet")
+    k = int(rounds.loc[rounds.arm == "pca_njf", "k"].iloc[0])  # fixed, in every round of the paper's arm
+    assert (rounds.loc[rounds.arm == "pca_njf", "k"] == k).all()
+    grows = rounds[rounds.arm == "pca_njf_k_grows"]
+    assert len(grows) and (grows.k == [max(k, n // 2) for n in grows.n_pca]).all()
     text = (bench / "report.md").read_text()
     for heading in ("Table 2 analogue", "Figure 3 analogue", "Table 4 analogue", "Shape modes", "Peer: trimesh",
                     "Label efficiency", "Speed", "The paper's targets"):

@@ -40,6 +40,11 @@ def test_bootstrap_grows_the_shape_space_and_fills_every_table(bootstrapped, tin
     assert (rounds.threshold_mm <= 20.0).all()
     for column in ("v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm"):
         assert rounds[column].notna().all(), column
+    assert (rounds.k == 8).all()
+    for n, row in rounds.iterrows():  # each round's Spearman of its score with the true error, over the eval split
+        e = t["evaluations"][t["evaluations"]["round"] == n]
+        rho = e[["chamfer_mm", "v2v_centred_cm"]].rank().corr().iloc[0, 1]
+        assert -1 <= row.score_spearman <= 1 and row.score_spearman == pytest.approx(rho)
 
     scores = t["scores"]
     assert (scores["round"] == 1).sum() == 6

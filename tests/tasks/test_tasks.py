@@ -74,6 +74,15 @@ def test_rebuild_pca_saves_a_versioned_space_and_reuses_it(pca_round):
     assert again["reused"] and again["version"] == pca["version"]
 
 
+def test_a_growing_space_gets_its_components_from_the_size_of_r_pca(tiny_workspace, tmp_path, template_file):
+    from bliss_core.shape_space import load_shape_space
+
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    plan = start_round.fn(str(ws), 1, dict(PCA_ONLY, k=4, k_max=9), template_file)
+    pca = rebuild_pca.fn(str(ws), 1, plan["r_pca"])  # 12 registrations: 12 // 2 = 6 components, within 4..9
+    assert pca["k"] == 6 and load_shape_space(pca["path"]).n_components == 6
+
+
 def test_register_scan_stores_the_candidate_and_reuses_it(pca_round):
     ws = pca_round["ws"]
     reg = pca_round["regs"][0]
@@ -132,6 +141,7 @@ def test_commit_adds_accepted_candidates_and_never_touches_manual_rows(pca_round
     assert set(scores.index[scores.accepted]) == accepted
     rounds = _table(ws, "rounds")
     assert rounds["round"].tolist() == [1] and rounds.n_accepted.iloc[0] == len(accepted)
+    assert rounds.k.iloc[0] == 8  # the components of the round's space
 
 
 def test_commit_is_idempotent(pca_round):

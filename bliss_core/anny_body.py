@@ -20,6 +20,10 @@ import torch
 
 # Local changes that are not a body's overall shape, or that no scan captures realistically.
 EXCLUDED_LOCAL_CHANGES = ("bulge-incr", "nipple")
+ADULT_AGES = (18.0, 65.0)
+"""Morphological ages (years) of the synthetic collections' bodies: adults, as in CAESAR."""
+ANNY_AGES = (0.0, 90.0)
+"""Morphological ages (years) that anny's `SimpleShapeDistribution` draws by default (children included)."""
 
 
 def default_cache_dirs(root: Path) -> None:
@@ -103,11 +107,15 @@ class AnnyBodies:
         phen = np.array([[values[k] for k in self.phenotype_labels]])
         return BodyShapes(phen, np.zeros((1, len(self.local_change_labels))))
 
-    def sample_shapes(self, n: int, seed: int, local_change_scale: float = 0.5) -> BodyShapes:
-        """Realistic adults: calibrated phenotypes (morphological age 18-65 y) and symmetric local changes.
+    def sample_shapes(self, n: int, seed: int, local_change_scale: float = 0.5,
+                      ages: tuple[float, float] = ADULT_AGES) -> BodyShapes:
+        """Realistic bodies: phenotypes from anny's `SimpleShapeDistribution` (gender U[0, 1]; height, weight,
+        muscle and proportions from Beta distributions given age, calibrated on WHO data) with morphological age
+        U[ages] (default: adults, 18-65 y), and symmetric local changes.
 
         Local changes are U[-s, s]; each right-side change copies its left partner plus a little asymmetry
-        (5 % of s); changes in EXCLUDED_LOCAL_CHANGES stay 0. Deterministic for a seed.
+        (5 % of s); changes in EXCLUDED_LOCAL_CHANGES stay 0; s = 0 gives phenotypes only. The phenotypes of a
+        seed do not depend on s. Deterministic for a seed.
         """
         from anny.shape_distribution import SimpleShapeDistribution
 
@@ -116,7 +124,7 @@ class AnnyBodies:
             dist = SimpleShapeDistribution(
                 self.model,
                 morphological_age_distribution=torch.distributions.Uniform(
-                    torch.tensor(18.0, dtype=torch.float64), torch.tensor(65.0, dtype=torch.float64)))
+                    torch.tensor(float(ages[0]), dtype=torch.float64), torch.tensor(float(ages[1]), dtype=torch.float64)))
             _, kwargs = dist.sample(n)
         phen = np.stack([kwargs[k].numpy() for k in self.phenotype_labels], axis=1)
 

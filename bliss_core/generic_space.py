@@ -59,8 +59,8 @@ FORMAT = 1
 GENERIC_SEED = 900_001
 """Seed of the generic bodies, far from the collections' seeds (0 by default, small integers in tests)."""
 DEFAULT_BODIES = 4000
-"""Bodies per generic space: both variants (with and without local changes, k = 11 and 30) build in about 3 minutes
-on one core (70-90 s of Anny and 15 s of PCA each; 1.7 GB of memory at most); docs/BENCHMARKS.md."""
+"""Bodies per generic space: both variants (with and without local changes, k = 11 and 30) build in about 3.5
+minutes on one core (70-100 s of Anny and 15 s of PCA each; 1.7 GB of memory at most); docs/BENCHMARKS.md."""
 
 
 @dataclass(frozen=True)
@@ -85,6 +85,9 @@ class GenericSpaceSpec:
         if len(ages) != 2 or not 0 <= ages[0] < ages[1] <= 90:
             raise ConfigError(f"ages must be (youngest, oldest) years within [0, 90], got {self.ages!r}")
         object.__setattr__(self, "ages", ages)
+        object.__setattr__(self, "n_bodies", int(self.n_bodies))  # plain numbers: the spec is hashed as JSON
+        object.__setattr__(self, "local_change_scale", float(self.local_change_scale))
+        object.__setattr__(self, "seed", int(self.seed))
 
     @property
     def label(self) -> str:
@@ -130,12 +133,6 @@ def space_key(template: Template, spec: GenericSpaceSpec, k: int, anny_version: 
     return h.hexdigest()[:16]
 
 
-def _installed_anny_version() -> str:
-    from importlib.metadata import version
-
-    return version("anny")
-
-
 def generic_spaces(template: Template, spec: GenericSpaceSpec, ks: Sequence[int], cache_dir: Path, *,
                    bodies=None, log: Callable[[str], None] = lambda _: None) -> dict[int, ShapeSpace]:
     """The generic shape space of `spec` with each number of components in `ks`, from the cache in `cache_dir`
@@ -148,8 +145,10 @@ def generic_spaces(template: Template, spec: GenericSpaceSpec, ks: Sequence[int]
     if bad:
         raise ConfigError(f"generic spaces of {spec.n_bodies} bodies support 1 to {spec.n_bodies - 1} components, "
                           f"asked for {bad}")
+    from bliss_core.template_build import installed_anny_version
+
     cache_dir = Path(cache_dir)
-    anny_version = _installed_anny_version()
+    anny_version = installed_anny_version()
     paths = {int(k): cache_dir / f"generic-{space_key(template, spec, k, anny_version)}.npz" for k in ks}
     missing = [k for k, p in paths.items() if not p.is_file()]
     if missing:

@@ -11,9 +11,9 @@ each resumes where it stopped; a finished arm (arm.json complete, same settings)
 - label_<p>: BLiSS PCA + NJF started from p % of the manual R_PCA and R_DEFORM (the rest become unregistered).
 
 Then the report under WORKSPACE/reports/benchmark/ (report.md, PNG figures, Parquet tables): the Table 2
-analogue, per-round v2v histograms and error heat maps of one eval scan (Figure 3), diversity by farthest-point
-sampling (Table 4), shape modes (Figure 5), trimesh's nricp_amberg from the same starting alignment, label
-efficiency, speed, and the paper's targets met or missed.
+analogue, per-round v2v histograms and error heat maps of one eval scan (Figure 3), generic Anny shape spaces
+fitted beside BLiSS's (Table 3), diversity by farthest-point sampling (Table 4), shape modes (Figure 5), trimesh's
+nricp_amberg from the same starting alignment, label efficiency, speed, and the paper's targets met or missed.
 """
 
 from __future__ import annotations
@@ -69,12 +69,19 @@ class Scale:
     """The peer's schedule (None: trimesh's default; see `peers.NricpConfig.steps`)."""
     diversity_pool: int = 5000
     diversity_samples: int = 500
+    generic_bodies: int = 4000
+    """Random Anny bodies per generic shape space (Table 3 analogue, `generic_space`)."""
+    generic_ks: tuple[int, ...] = (11, 30)
+    """Components of the generic shape spaces (the paper's 11 and a larger k)."""
+    generic_scans: int | None = None
+    """Eval scans the shape spaces are fitted to (None: all)."""
 
 
 SCALES = {
     # tiny: structure only (tests, on two shared cores); shorter fits, a small network, a short peer schedule
     "tiny": Scale(rounds=2, side_rounds=1, label_fractions=(0.5,), peer_scans=1, peer_points=3000,
                   peer_steps=((0.02, 0.0, 0.5, 3), (0.01, 0.0, 0.0, 3)), diversity_pool=300, diversity_samples=50,
+                  generic_bodies=40, generic_ks=(8, 16), generic_scans=2,
                   config=dict(k=8, max_workers=2, fit=dict(coarse_iterations=10, fine_iterations=4),
                               njf=dict(width=32, depth=2, code_width=32, n_scan_points=256, n_shape_points=256,
                                        epochs=5))),
@@ -378,6 +385,52 @@ def peer_and_speed(bench_dir: str, arm_name: str, n_scans: int | None, peer_poin
     return str(path)
 
 
+@task(name="generic_spaces_table", **_NO_CACHE)
+def generic_spaces_table(bench_dir: str, arm_name: str, n_bodies: int, ks: tuple[int, ...],
+                         n_scans: int | None) -> str:
+    """Table 3 analogue: generic Anny shape spaces (`generic_space`: with and without local changes, each k of
+    `ks`) and the arm's last shape space, each fitted to the first eval scans with the same g + final fit (the
+    arm's settings, no deformer), beside the arm's own registrations of those scans. Per-scan rows in
+    table3_generic_scans.parquet (kept across runs: rows already there are not redone), the summary in
+    table3_generic.parquet."""
+    from bliss_core.generic_space import GenericSpaceSpec, default_cache_dir, fit_spaces_to_scans, generic_spaces, \
+        summarize_fits
+    from bliss_core.round_store import round_config
+    from bliss_core.shape_space import load_shape_space
+    from tasks import MODELS
+
+    log = get_run_logger()
+    bench = Path(bench_dir)
+    ws = _arm_ws(bench, arm_name)
+    last = completed_rounds(ws)[-1]
+    template = MODELS.template(ws, last)
+    bliss = load_shape_space(RoundPaths(ws.rounds_dir, last).pca)
+    bliss_label = f"BLiSS round {last} space ({bliss.n_train} registrations)"
+    spaces, kinds = {bliss_label: bliss}, {bliss_label: "bliss_space"}
+    for scale in (0.5, 0.0):
+        spec = GenericSpaceSpec(n_bodies=n_bodies, local_change_scale=scale)
+        for k, space in generic_spaces(template, spec, ks, default_cache_dir(), log=log.info).items():
+            spaces[f"{spec.label}, k = {k}"] = space
+            kinds[f"{spec.label}, k = {k}"] = "generic"
+    evals = tables.read_table(ws.table_path("evaluations"), EVALUATIONS)
+    evals = evals[evals["round"] == last]
+    ids = sorted(set(evals["scan_id"]))[:n_scans]
+    set_compute_threads(1)
+    rows = fit_spaces_to_scans(template, spaces, round_config(ws, last), ws, ids,
+                               bench / "table3_generic_scans.parquet", log=log.info)
+    table = [dict(r, kind=kinds[r["space"]]) for r in summarize_fits(rows, list(spaces))]
+    own = evals[evals["scan_id"].isin(ids)]  # the arm's registrations (PCA + deformer + final fit) of the scans
+    table.insert(1, dict(space=f"BLiSS round {last} registration (PCA + NJF + final fit)", kind="bliss_registration",
+                         n_train=bliss.n_train, k=bliss.n_components, n_scans=len(own),
+                         v2v_cm=float(own["v2v_centred_cm"].mean()),
+                         v2v_median_cm=float(own["v2v_centred_cm"].median()),
+                         v2v_raw_cm=float(own["v2v_cm"].mean()), v2p_cm=float(own["v2p_cm"].mean()),
+                         posed_v2v_cm=float(own["posed_v2v_cm"].mean()),
+                         v2v_g_cm=float(own["v2v_centred_pca_cm"].mean()), floor_v2v_cm=math.nan, seconds=math.nan))
+    path = _write_parquet(pd.DataFrame(table), bench / "table3_generic.parquet")
+    return str(path)
+
+
 @task(name="diversity_and_modes", **_NO_CACHE)
 def diversity_and_modes(bench_dir: str, source: str, arm_name: str, n_pool: int, n_samples: int) -> dict:
     """Table 4 analogue (FPS diversity of BLiSS's first and last shape spaces and of a PCA of all the ground
@@ -417,7 +470,7 @@ def _ratio(a, b) -> float:
     return a / b if b and math.isfinite(a) and math.isfinite(b) else math.nan
 
 
-def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame) -> list[dict]:
+def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame, generic: pd.DataFrame | None = None) -> list[dict]:
     """The paper's ratios as targets: met or missed, with the measured value."""
     out = []
 
@@ -440,6 +493,13 @@ def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame) -> list[dict]:
         r = _ratio(float(peer["seconds_peer"].median()), float(peer["seconds_bliss"].median()))
         add("BLiSS at least 5x faster per scan than the peer (median seconds ratio >= 5)", r,
             r >= 5 if math.isfinite(r) else None, "peer seconds exclude the projection it starts from")
+    if generic is not None and len(generic):
+        own = generic[generic["kind"] == "bliss_space"].iloc[0]
+        same_k = generic[(generic["kind"] == "generic") & (generic["k"] == own["k"])]
+        r = _ratio(float(same_k["v2v_cm"].min()), float(own["v2v_cm"])) if len(same_k) else math.nan
+        add(f"BLiSS's final space at least as accurate as every generic Anny space of the same k = {int(own['k'])} "
+            "(best generic / BLiSS v2v >= 1)", r, r >= 1 if math.isfinite(r) else None,
+            "both fitted with g + final fit; the paper's Table 3 claim")
     return out
 
 
@@ -508,6 +568,28 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     if heat:
         md += [f"Per-vertex error of eval scan {heat['scan_id']} over rounds (front above, back below):", "",
                "![heat maps](fig3_heatmaps.png)", ""]
+
+    # Table 3
+    generic_path = bench_dir / "table3_generic.parquet"
+    generic = pd.read_parquet(generic_path) if generic_path.is_file() else pd.DataFrame()
+    if len(generic):
+        md += ["## Table 3 analogue: generic shape spaces", "",
+               f"Each shape space fitted to {int(generic['n_scans'].max())} eval scans with the same g + final fit "
+               "(the arm's settings, no deformer), beside the arm's own registrations of them. Generic spaces: a PCA "
+               "of random Anny bodies from Anny's own phenotype distribution (ages 0-90 y, children included; the "
+               "collection's bodies are adults 18-65 y), with the collection's local changes or without "
+               "(`bliss_core.generic_space`). v2v is the paper's (centred canonical), posed v2v in the scan's "
+               "frame; g: the X0 of the projection alone; floor: the true body projected on the space (means, cm; "
+               "seconds: median per scan).", "",
+               markdown_table(generic.to_dict("records"),
+                              ["space", "n_train", "k", "n_scans", "v2v_cm", "v2v_median_cm", "v2v_raw_cm", "v2p_cm",
+                               "posed_v2v_cm", "v2v_g_cm", "floor_v2v_cm", "seconds"],
+                              ["space", "shapes", "k", "scans", "v2v mean", "v2v median", "raw v2v mean", "v2p mean",
+                               "posed v2v mean", "g's X0 v2v", "floor v2v", "s / scan"]),
+               "", "Paper (v2v / v2p, cm): SMPL (3,800 registrations, k = 11) 1.72 / 0.62, STAR (15,000) 2.15 / 0.58, "
+               "GHUM-PCA (64,000) 6.74 / 3.01, GHUM-VAE 5.89 / 2.63, BLiSS (200) 0.90 / 0.65. The synthetic "
+               "collection is drawn from Anny itself, so a generic Anny space is closer to its bodies than SMPL's "
+               "is to CAESAR's.", ""]
 
     # Table 4 and modes
     if diversity:
@@ -608,7 +690,7 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
         md += [f"Prefect's overhead: {overhead} is not there (benchmarks/bm_round.py writes it).", ""]
 
     # targets
-    tg = targets({r["arm"]: r for r in t2}, rounds, peer)
+    tg = targets({r["arm"]: r for r in t2}, rounds, peer, generic)
     _write_parquet(pd.DataFrame([dict(t, measured=str(t["measured"])) for t in tg]), bench_dir / "targets.parquet")
     md += ["## The paper's targets", "",
            markdown_table([dict(t, met="n/a" if t["met"] is None else ("met" if t["met"] else "missed")) for t in tg],
@@ -628,7 +710,8 @@ def benchmark(workspace: str, scale: str = "small", arms: list[str] | None = Non
               config: dict | None = None, template: str | None = None) -> dict:
     """Run the benchmark arms on the synthetic collection in `workspace` (finished arms are skipped) and write
     WORKSPACE/reports/benchmark/report.md with its figures and tables. arms: a subset of the arm names;
-    report_only: no arm and no peer scan is run, the report covers the finished arms and the peer's scans so far;
+    report_only: no arm, no peer scan and no generic-space fit is run, the report covers the finished arms and
+    the peer's and the generic spaces' results so far;
     config: BlissConfig settings over the scale's (e.g. max_workers, task_runner)."""
     if scale not in SCALES:
         raise ConfigError(f"unknown benchmark scale {scale!r}; choose one of {', '.join(SCALES)}")
@@ -662,6 +745,7 @@ def benchmark(workspace: str, scale: str = "small", arms: list[str] | None = Non
         heat = heat_maps(str(bench), main)
         if not report_only:  # the peer takes seconds to a minute per scan: a report-only run uses the rows so far
             peer_and_speed(str(bench), main, sc.peer_scans, sc.peer_points, sc.peer_steps)
+            generic_spaces_table(str(bench), main, sc.generic_bodies, sc.generic_ks, sc.generic_scans)
         div = diversity_and_modes(str(bench), str(ws.root), main, sc.diversity_pool, sc.diversity_samples)
     report = write_report(bench, scale, sc, all_arms, str(ws.root), heat, div)
     create_markdown_artifact(markdown=report.read_text()[:60000], key=artifact_key(ws, "benchmark"),

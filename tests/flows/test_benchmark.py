@@ -14,7 +14,8 @@ pytestmark = pytest.mark.usefixtures("prefect_harness")
 
 FIGURES = ("fig3_histograms.png", "fig3_heatmaps.png", "fig5_shape_modes.png", "label_efficiency.png", "scaling.png")
 TABLES = ("table2.parquet", "rounds.parquet", "evaluations.parquet", "table4_diversity.parquet", "peer.parquet",
-          "speed.parquet", "scaling.parquet", "label_efficiency.parquet", "heatmaps.parquet", "targets.parquet")
+          "speed.parquet", "scaling.parquet", "label_efficiency.parquet", "heatmaps.parquet", "targets.parquet",
+          "table3_generic.parquet", "table3_generic_scans.parquet")
 ARMS = ("pca_njf", "full_annotation", "pca_only", "baseline_displacement", "baseline_edge", "label_50")
 
 
@@ -36,7 +37,7 @@ def test_every_arm_runs_and_the_report_has_its_sections(benchmarked):
     for name in TABLES:
         assert len(pd.read_parquet(bench / name)) > 0, name
     text = (bench / "report.md").read_text()
-    for heading in ("Table 2 analogue", "Figure 3 analogue", "Table 4 analogue", "Shape modes", "Peer: trimesh",
+    for heading in ("Table 2 analogue", "Figure 3 analogue", "Table 3 analogue", "Table 4 analogue", "Shape modes", "Peer: trimesh",
                     "Label efficiency", "Speed", "The paper's targets"):
         assert f"## {heading}" in text, heading
     assert "prefect_overhead.json" in text  # quoted, or said to be missing
@@ -88,7 +89,28 @@ def test_peer_speed_diversity_and_targets_have_numbers(benchmarked):
     assert speed["median_s"].map(math.isfinite).all()
     assert pd.read_parquet(bench / "scaling.parquet")["n_scans"].nunique() >= 3
     targets = pd.read_parquet(bench / "targets.parquet")
-    assert len(targets) == 6 and targets["target"].str.contains("FULL ANNOTATION").any()
+    assert len(targets) == 7 and targets["target"].str.contains("FULL ANNOTATION").any()
+    assert targets["target"].str.contains("generic Anny space").any()
+
+
+def test_table3_fits_generic_spaces_beside_blisss_final_one(benchmarked):
+    ws, _ = benchmarked
+    bench = ws / "reports" / "benchmark"
+    t3 = pd.read_parquet(bench / "table3_generic.parquet")
+    assert list(t3["kind"]) == ["bliss_space", "bliss_registration"] + ["generic"] * 4
+    generic = t3[t3["kind"] == "generic"]
+    assert sorted(generic["k"]) == [8, 8, 16, 16] and (generic["n_train"] == 40).all()  # the tiny scale's
+    assert generic["space"].str.contains("local changes").sum() == 2
+    assert (t3["n_scans"] == 2).all()
+    for col in ("v2v_cm", "v2v_raw_cm", "v2p_cm", "posed_v2v_cm", "v2v_g_cm"):
+        assert t3[col].map(math.isfinite).all() and (t3[col] > 0).all(), col
+    per_scan = pd.read_parquet(bench / "table3_generic_scans.parquet")
+    assert len(per_scan) == 5 * 2 and per_scan["scan_id"].nunique() == 2  # 5 spaces fitted, 2 eval scans each
+    # the registration row is the arm's own evaluation of the same scans in its last round
+    evals = pd.read_parquet(bench / "evaluations.parquet")
+    own = evals[(evals["arm"] == "pca_njf") & (evals["round"] == evals.loc[evals["arm"] == "pca_njf", "round"].max())
+                & evals["scan_id"].isin(per_scan["scan_id"])]
+    assert t3.loc[t3["kind"] == "bliss_registration", "v2v_cm"].item() == pytest.approx(own["v2v_centred_cm"].mean())
 
 
 def test_a_rerun_skips_the_finished_arms(benchmarked):

@@ -163,7 +163,8 @@ def _load_config(args):
             raise ConfigError(f"config file {path} is not valid {'YAML' if path.suffix.lower() in ('.yaml', '.yml') else 'JSON'}: {exc}") from None
         if not isinstance(data, dict):
             raise ConfigError(f"config file {path} must hold a mapping of settings")
-    flags = dict(k=args.k, k_max=args.k_max, max_workers=args.workers, threshold_ceiling_mm=args.ceiling_mm, rounds=args.rounds)
+    flags = dict(k=args.k, k_max=args.k_max, max_workers=args.workers, threshold_ceiling_mm=args.ceiling_mm,
+                 rounds=args.rounds)
     data.update({k: v for k, v in flags.items() if v is not None})
     if getattr(args, "deformer", None):
         data["deformer"] = args.deformer

@@ -134,7 +134,8 @@ def main() -> None:
     shapes = tables.stack_verts(manual.loc[pca_ids, "verts"]).astype(np.float64)
     if args.pca_truths:
         more = sorted(scans.scan_id[(scans.split == "unregistered") & (scans.status == "ok")])
-        extra = [load_truth(ws.truth_dir / f"{i}.npz")["canonical_verts"] for i in more[: args.pca_truths - len(shapes)]]
+        extra = [load_truth(ws.truth_dir / f"{i}.npz")["canonical_verts"]
+                 for i in more[: args.pca_truths - len(shapes)]]
         shapes = np.concatenate([shapes, np.asarray(extra, np.float64)])[: args.pca_truths]
         pca_ids = list(pca_ids) + more[: len(shapes) - len(pca_ids)]
     space = fit_shape_space(shapes, k=cfg.k)

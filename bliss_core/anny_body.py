@@ -124,7 +124,8 @@ class AnnyBodies:
             dist = SimpleShapeDistribution(
                 self.model,
                 morphological_age_distribution=torch.distributions.Uniform(
-                    torch.tensor(float(ages[0]), dtype=torch.float64), torch.tensor(float(ages[1]), dtype=torch.float64)))
+                    torch.tensor(float(ages[0]), dtype=torch.float64),
+                    torch.tensor(float(ages[1]), dtype=torch.float64)))
             _, kwargs = dist.sample(n)
         phen = np.stack([kwargs[k].numpy() for k in self.phenotype_labels], axis=1)
 

@@ -262,7 +262,8 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
     body = "\n".join([
         f"# BLiSS round {number}",
         "",
-        f"- shape space of {row.get('k')} components built from **{row['n_pca']}** registrations; deformation model from {row['n_deform']} pairs",
+        f"- shape space of {row.get('k')} components built from **{row['n_pca']}** registrations; deformation model "
+        f"from {row['n_deform']} pairs",
         f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
         f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = best {_fmt(th['min_mm'], 'mm')} + spread "
         f"{_fmt(th['std_mm'], 'mm')}{cap}",

@@ -325,7 +325,8 @@ def _rebuild_rounds(ws, frames, complete):
             no_seconds.append(number)
         nan = math.nan
         pca = _pca_info(ws, number)
-        rows.append(dict(round=number, n_pca=int(plan.get("n_pca", 0)), k=pca.get("k"), n_deform=int(plan.get("n_deform", 0)),
+        rows.append(dict(round=number, n_pca=int(plan.get("n_pca", 0)), k=pca.get("k"),
+                         n_deform=int(plan.get("n_deform", 0)),
                          n_pending=int(plan.get("n_pending", 0)),
                          threshold_mm=float((info.get("threshold") or {}).get("threshold_mm", nan)),
                          n_accepted=int(info.get("n_accepted", 0)),

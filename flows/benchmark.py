@@ -555,8 +555,8 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     # rounds of every arm
     md += ["## Rounds of every arm", "",
            markdown_table(rounds.sort_values(["arm", "round"]).to_dict("records"),
-                          ["arm", "round", "n_pca", "k", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm",
-                           "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "score_spearman",
+                          ["arm", "round", "n_pca", "k", "n_pending", "threshold_mm", "n_accepted",
+                           "v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "score_spearman",
                            "seconds_total"]), ""]
 
     # Figure 3

@@ -43,8 +43,8 @@ def test_every_arm_runs_and_the_report_has_its_sections(benchmarked):
     grows = rounds[rounds.arm == "pca_njf_k_grows"]
     assert len(grows) and (grows.k == [max(k, n // 2) for n in grows.n_pca]).all()
     text = (bench / "report.md").read_text()
-    for heading in ("Table 2 analogue", "Figure 3 analogue", "Table 3 analogue", "Table 4 analogue", "Shape modes", "Peer: trimesh",
-                    "Label efficiency", "Speed", "The paper's targets"):
+    for heading in ("Table 2 analogue", "Figure 3 analogue", "Table 3 analogue", "Table 4 analogue", "Shape modes",
+                    "Peer: trimesh", "Label efficiency", "Speed", "The paper's targets"):
         assert f"## {heading}" in text, heading
     assert "prefect_overhead.json" in text  # quoted, or said to be missing
 

@@ -142,7 +142,7 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None,
     # facing: start the coarse stage from each candidate, continue the one with the lower energy
     best = None
     height = scan_height(scan)
-    for yaw in facing_candidates(coarse):
+    for yaw in facing_candidates(coarse, model.profile.widest_axis):
         state, _, energy, _ = _iterate(model, _initial_state(model, coarse, yaw, height), coarse_stage, facing_radii,
                                        cfg, rigid)
         if best is None or energy < best[1]:

@@ -1,9 +1,10 @@
 """The body model that g fits (`FitModel`), its state, its evaluation and the parameter update.
 
 The model: X0(beta) = mean + sum_k beta_k sigma_k c_k (whitened betas), posed by LBS with the template's
-skeleton. Only the bones that matter for an A-posed scan are optimized (`FIT_BONES`); every other bone keeps
-a zero local rotation, so it moves rigidly with its nearest optimized ancestor, and its skinning weight is
-summed into that ancestor's group: skinning becomes a (V x G) weight matrix over G = 20 groups.
+skeleton. Only the bones that matter for a scan are optimized (the template profile's `fit_bones`: `FIT_BONES`
+for the body, neck, head and jaw for `anny-head`); every other bone keeps a zero local rotation, so it moves
+rigidly with its nearest optimized ancestor, and its skinning weight is summed into that ancestor's group:
+skinning becomes a (V x G) weight matrix over G groups (20 for the body, 6 for the head).
 
 A state (`_State`) holds the G bones' local rotations, the root translation and the betas; `_evaluate` poses it.
 Parameter updates of a bone are rotations delta (axis-angle, world axes) about its current posed joint,
@@ -23,12 +24,9 @@ from bliss_core.errors import TemplateError
 from bliss_core.fit_config import FitConfig
 from bliss_core.shape_space import ShapeSpace
 from bliss_core.template import Template
+from bliss_core.template_profile import BODY, profile_of
 
-FIT_BONES = (
-    "root", "spine05", "spine03", "spine01", "neck01", "head", "clavicle.L", "clavicle.R",
-    "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R", "wrist.L", "wrist.R",
-    "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R",
-)
+FIT_BONES = BODY.fit_bones  # the body's (anny-7k); a template's own are `profile_of(template.name).fit_bones`
 
 
 @dataclass
@@ -45,7 +43,13 @@ class FitModel:
             raise TemplateError(f"shape space has {s.mean.shape[0]} vertices, template {t.name!r} has {t.n_verts}: "
                                 "they must share the template's topology")
         names = list(t.bone_names)
-        self.bones = np.array([names.index(b) for b in FIT_BONES])
+        self.profile = profile_of(t.name)
+        self.fit_bones = self.profile.fit_bones
+        missing = [b for b in self.fit_bones if b not in names]
+        if missing:
+            raise TemplateError(f"template {t.name!r} has no bone(s) {missing} that g fits ({self.profile.subject} "
+                                f"profile); name the template after a built-in one whose skeleton it has")
+        self.bones = np.array([names.index(b) for b in self.fit_bones])
         # group of each of the J bones: its nearest optimized ancestor (or itself)
         is_fit = {int(b): g for g, b in enumerate(self.bones)}
         group = np.empty(t.n_joints, dtype=np.int64)
@@ -60,7 +64,7 @@ class FitModel:
         for j in range(t.n_joints):
             self.weights[:, group[j]] += t.weights[:, j]
         if any(self.parent[g] >= g for g in range(1, n_groups)):
-            raise TemplateError(f"FIT_BONES must list every bone after its parent (template {t.name!r})")
+            raise TemplateError(f"the fitted bones must list every bone after its parent (template {t.name!r})")
         # in_subtree[b, g]: group g moves with bone b
         self.in_subtree = np.eye(n_groups, dtype=bool)
         for g in range(n_groups):
@@ -79,7 +83,7 @@ class FitModel:
         a_pose = t.a_pose[: t.n_joints * 3].reshape(t.n_joints, 3)[self.bones]
         self.a_pose_rot = Rotation.from_rotvec(a_pose).as_matrix()  # (G, 3, 3)
         self.a_pose_aa = a_pose
-        self.is_trunk = np.array([b.startswith(("spine", "neck", "head", "clavicle")) for b in FIT_BONES])
+        self.is_trunk = np.array([b.startswith(self.profile.trunk_prefixes) for b in self.fit_bones])
         self.faces = t.faces
         self.vertex_faces = incidence(t.faces, t.n_verts)
 

@@ -16,7 +16,7 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
-from bliss_core.fit_model import FIT_BONES, FitModel, _chain, _posed_subset, _State, _translation_shape_derivative_of
+from bliss_core.fit_model import FitModel, _chain, _posed_subset, _State, _translation_shape_derivative_of
 
 
 def scan_height(scan: np.ndarray) -> float:
@@ -94,10 +94,12 @@ def _choose_arm_angles(m: FitModel, s: _State, scan: np.ndarray, scan_tree: KDTr
     Scan poses hold the arms 30-70 degrees below horizontal; from the A-pose's 45 degrees, an arm held 60+
     degrees down starts 15-20 cm off its scan points, and the iterations pull the hand onto the hips or the
     torso (the pose prior, centred on the A-pose, pulls the same way). One side at a time, the other fixed."""
-    names = list(FIT_BONES)
+    if m.profile.arm_bones is None:  # a head: no arms
+        return
+    names = list(m.fit_bones)
     index = np.arange(0, m.template.n_verts, max(1, m.template.n_verts // PLACEMENT_POINTS[0]))
-    for side, sign in (("L", 1.0), ("R", -1.0)):
-        g = names.index(f"upperarm01.{side}")
+    for bone, sign in zip(m.profile.arm_bones, (1.0, -1.0)):
+        g = names.index(bone)
         rots = Rotation.from_rotvec([[0.0, sign * np.radians(a), 0.0] for a in ARM_DOWN_DEG]).as_matrix()
         placed = []
         for r in rots:
@@ -126,11 +128,14 @@ def _horizontal_shift(verts: np.ndarray, scan: np.ndarray, scan_tree: KDTree, re
     return best[:2]
 
 
-def facing_candidates(scan: np.ndarray) -> list[float]:
-    """Yaw angles (radians) that turn the body's left-right axis (canonical x) onto the scan's widest
-    horizontal direction: two candidates, half a turn apart."""
+def facing_candidates(scan: np.ndarray, widest_axis: str = "x") -> list[float]:
+    """Yaw angles (radians) that turn the canonical axis along which the subject is widest (`widest_axis`: "x",
+    a body's left-right; "y", a head's front-back, see `template_profile`) onto the scan's widest horizontal
+    direction: two candidates, half a turn apart."""
     xy = scan[:, :2] - scan[:, :2].mean(0)
     _, vecs = np.linalg.eigh(xy.T @ xy)
     axis = vecs[:, -1]
     yaw = float(np.arctan2(axis[1], axis[0]))
+    if widest_axis == "y":  # canonical +y turned by yaw - 90 degrees lies along the scan's axis
+        yaw -= np.pi / 2
     return [yaw, yaw + np.pi]

@@ -1,0 +1,77 @@
+"""What the pipeline knows about a built-in template beyond its arrays: the subject its scans show, the
+skeleton subset g fits, how g starts, and how a scan of that subject is checked at ingest.
+
+Two built-in templates: `anny-7k` (the body, the default) and `anny-head` (Anny's head and neck). A template
+file carries its name; `profile_of(name)` gives its profile. A user-supplied template of another name is
+treated as a body (the behaviour before there was a second template); its skeleton must then have the body's
+FIT bones (`FitModel` says so otherwise).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from bliss_core.errors import TemplateError
+
+__all__ = ["BODY", "HEAD", "PROFILES", "TemplateProfile", "profile_of", "template_names"]
+
+
+@dataclass(frozen=True)
+class TemplateProfile:
+    """Per-template settings that are not arrays (see the module doc)."""
+
+    name: str
+    #: "body" (a standing person, whole) or "head" (head and neck): what a scan of this template shows.
+    subject: str
+    #: The bones g optimizes, each after its parent; every other bone moves rigidly with its nearest listed
+    #: ancestor.
+    fit_bones: tuple[str, ...]
+    #: Name prefixes of the fitted bones whose rotation varies little (the pose prior's narrow spread,
+    #: `FitConfig.trunk_prior_deg`); the others get `pose_prior_deg`.
+    trunk_prefixes: tuple[str, ...]
+    #: The (left, right) upper-arm bones whose start angle g searches (`fit_start._choose_arm_angles`); None:
+    #: no arms.
+    arm_bones: tuple[str, str] | None
+    #: The canonical axis along which a scan of this subject is widest horizontally: "x" (left-right: a body
+    #: with its arms out) or "y" (front-back: a head, nose to back). g's facing candidates align it with the
+    #: scan's widest horizontal direction.
+    widest_axis: str
+    #: Plausible height of a scan (its robust vertical extent) in metres; it decides the units of a scan file.
+    scan_height_range_m: tuple[float, float]
+    #: Check that a scan is one person standing upright (`plausibility.check_standing_body`).
+    check_standing: bool
+    #: One line for `--help` and reports.
+    description: str
+
+
+BODY = TemplateProfile(
+    name="anny-7k", subject="body",
+    fit_bones=("root", "spine05", "spine03", "spine01", "neck01", "head", "clavicle.L", "clavicle.R",
+               "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R", "wrist.L", "wrist.R",
+               "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R"),
+    trunk_prefixes=("spine", "neck", "head", "clavicle"), arm_bones=("upperarm01.L", "upperarm01.R"),
+    widest_axis="x", scan_height_range_m=(0.5, 2.5), check_standing=True,
+    description="Anny's body decimated to 6,890 vertices, canonical T-pose (the default)")
+
+HEAD = TemplateProfile(
+    name="anny-head", subject="head",
+    # the neck chain, the skull and the jaw; the face's expression bones (lips, cheeks, eyelids...) and the
+    # tongue move with the head or the jaw
+    fit_bones=("root", "neck01", "neck02", "neck03", "head", "jaw"),
+    trunk_prefixes=("root", "neck", "head", "jaw"), arm_bones=None,
+    widest_axis="y", scan_height_range_m=(0.12, 0.6), check_standing=False,
+    description="Anny's head and neck (4,200 vertices, no eyeballs or tongue), canonical neutral pose")
+
+PROFILES = {p.name: p for p in (BODY, HEAD)}
+
+
+def template_names() -> tuple[str, ...]:
+    """Names of the built-in templates, the default first."""
+    return tuple(PROFILES)
+
+
+def profile_of(name: str) -> TemplateProfile:
+    """The profile of the template called `name` (a user template of another name: the body's)."""
+    if not isinstance(name, str) or not name:
+        raise TemplateError(f"a template name must be a non-empty string, got {name!r}")
+    return PROFILES.get(name, BODY)

@@ -56,10 +56,19 @@ def _rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return eye + sin[..., None] * kx + (1 - cos)[..., None] * (kx @ kx)
 
 
-class AnnyBodies:
-    """Anny's full-body model with 254 local changes, posed through world bone poses."""
+ANNY_MODELS = {  # subject -> anny.Anny arguments (both offline; never the smpl/smplx topologies, which download)
+    "body": dict(),
+    "head": dict(rig="makehuman-head", topology="head"),  # 4,538 vertices, 64 bones (neck, head, jaw, face)
+}
 
-    def __init__(self):
+
+class AnnyBodies:
+    """Anny's full-body model (subject "body") or its head and neck ("head"), with 254 local changes (142 of
+    them move the head), posed through world bone poses."""
+
+    def __init__(self, subject: str = "body"):
+        if subject not in ANNY_MODELS:
+            raise ValueError(f"unknown Anny subject {subject!r}; choose one of {sorted(ANNY_MODELS)}")
         try:  # anny imports warp, whose banner is noise on a CPU machine
             import warp
 
@@ -68,7 +77,8 @@ class AnnyBodies:
             pass
         import anny  # slow: only here
 
-        self.model = anny.Anny(local_changes="default", skinning_method="lbs")
+        self.subject = subject
+        self.model = anny.Anny(local_changes="default", skinning_method="lbs", **ANNY_MODELS[subject])
         self.model.requires_grad_(False)
         self.phenotype_labels = list(self.model.phenotype_labels)
         self.local_change_labels = list(self.model.local_change_labels)
@@ -155,7 +165,8 @@ class AnnyBodies:
         return t(shapes.phenotypes), t(shapes.local_changes)
 
     def canonical(self, shapes: BodyShapes) -> dict[str, np.ndarray]:
-        """Canonical T-pose of each body: arms horizontal, elbows straight, root joint at the origin.
+        """Canonical T-pose of each body: arms horizontal, elbows straight, root joint at the origin (a head has
+        no arms: its canonical pose is Anny's rest pose, neck straight, with the root joint at the origin).
 
         Returns verts (B, 13718, 3), bone_poses (B, J, 4, 4) (world poses of the bones in the canonical frame),
         joints (B, J, 3) (bone heads), root_offset (B, 3) (Anny's root head, subtracted from everything).
@@ -164,7 +175,8 @@ class AnnyBodies:
         with torch.no_grad():
             rest = self.model(phenotype_kwargs=phen, local_changes_kwargs=lc)
             poses = rest["rest_bone_poses"].clone()
-            for side, sign in (("L", 1.0), ("R", -1.0)):
+            sides = (("L", 1.0), ("R", -1.0)) if "upperarm01.L" in self.bone_labels else ()
+            for side, sign in sides:
                 target = torch.tensor([sign, 0.0, 0.0], dtype=torch.float64).expand(len(phen), 3)
                 # Upper arm to horizontal, then the forearm in line with it.
                 for bone, tip in ((f"upperarm01.{side}", f"lowerarm01.{side}"),

@@ -1,6 +1,8 @@
-"""Build the default `anny-7k` template from Anny (the only place the template meets anny).
+"""Build the built-in templates from Anny (the only place a template meets anny): the default `anny-7k` (the
+body) and `anny-head` (head and neck, `build_anny_head`). `ensure_template(data_root, name=...)` loads one from
+its cache, building it when missing or when its inputs changed.
 
-Steps (each a function below):
+Steps of `anny-7k` (each a function below):
 1. The mean adult in the canonical T-pose; keep Anny's body component (drop eyes and tongue).
 2. Quadric decimation to about 6,900 vertices (open3d), once.
 3. `from_anny`: each decimated vertex becomes a fixed barycentric point of Anny's surface, so every Anny shape
@@ -9,6 +11,11 @@ Steps (each a function below):
 5. Joint regressor: least squares over the nearest template vertices of each joint, fitted on the canonical
    T-pose of many sampled adults, with weights summing to 1 (translation-equivariant); error on held-out bodies.
 6. The A-pose used to initialize fits.
+
+`anny-head` is Anny's head topology (rig "makehuman-head": 64 bones) without eyeballs and tongue: its largest
+component, 4,200 vertices, open at the neck, not decimated (`from_anny` selects vertices); its canonical pose
+is Anny's rest pose with the root joint (the neck's base) at the origin, its fits start from that pose, and its
+joint regressor is fitted like the body's, on sampled heads.
 """
 
 from __future__ import annotations
@@ -23,9 +30,12 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from bliss_core.errors import TemplateError
 from bliss_core.template import DEFAULT_TEMPLATE, Template, load_template, save_template
+from bliss_core.template_profile import HEAD, template_names
 
 BUILD_CODE_VERSION = 1  # bump when the build changes what it produces
+HEAD_BUILD_CODE_VERSION = 1  # likewise for anny-head
 
 
 @dataclass(frozen=True)
@@ -45,13 +55,38 @@ class TemplateBuildConfig:
     batch_size: int = 50
 
 
+@dataclass(frozen=True)
+class HeadTemplateBuildConfig:
+    """Inputs of the `anny-head` build (rebuilt whenever any of them, or anny's version, changes)."""
+
+    n_regressor_heads: int = 1200  # sampled adult heads the joint regressor is fitted on
+    n_holdout_heads: int = 200  # further heads its error is measured on
+    regressor_neighbours: int = 1024  # template vertices each joint is regressed from
+    regressor_ridge: float = 1e-5  # as the body's (see TemplateBuildConfig)
+    seed: int = 20261213
+    local_change_scale: float = 0.5
+    batch_size: int = 100
+
+
 def template_path(data_root: Path, name: str = DEFAULT_TEMPLATE) -> Path:
     return Path(data_root) / "templates" / name / "template.npz"
 
 
-def build_digest(config: TemplateBuildConfig, anny_version: str) -> str:
-    blob = json.dumps(dict(config=asdict(config), anny=anny_version, code=BUILD_CODE_VERSION), sort_keys=True)
+def build_digest(config: TemplateBuildConfig | HeadTemplateBuildConfig, anny_version: str) -> str:
+    """16 hex digits keying a build's inputs (the anny-7k digest hashes what it always hashed)."""
+    payload = dict(config=asdict(config), anny=anny_version, code=BUILD_CODE_VERSION)
+    if isinstance(config, HeadTemplateBuildConfig):
+        payload.update(template=HEAD.name, code=HEAD_BUILD_CODE_VERSION)
+    blob = json.dumps(payload, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def check_template_name(name: str) -> str:
+    """`name` if it is a built-in template, else TemplateError saying which exist."""
+    if name not in template_names():
+        raise TemplateError(f"unknown template {name!r}; the built-in ones are {', '.join(template_names())} "
+                            "(a template of your own: pass the path of its .npz)")
+    return name
 
 
 def installed_anny_version() -> str:
@@ -60,13 +95,20 @@ def installed_anny_version() -> str:
     return version("anny")
 
 
-def ensure_template(data_root: Path, config: TemplateBuildConfig = TemplateBuildConfig(), *, force: bool = False,
-                    log=print) -> tuple[Template, dict, bool]:
-    """Load the cached `anny-7k` template, building it first if missing or if its inputs changed.
+def ensure_template(data_root: Path, config: TemplateBuildConfig | HeadTemplateBuildConfig | None = None, *,
+                    name: str = DEFAULT_TEMPLATE, force: bool = False, log=print) -> tuple[Template, dict, bool]:
+    """Load the cached built-in template `name` (`anny-7k` or `anny-head`), building it first if missing or
+    if its inputs changed. `config`: the build's inputs (default: that template's defaults).
 
     Returns (template, manifest, built_now).
     """
-    path = template_path(data_root)
+    check_template_name(name)
+    build = build_anny_head if name == HEAD.name else build_anny_7k
+    config_type = HeadTemplateBuildConfig if name == HEAD.name else TemplateBuildConfig
+    config = config_type() if config is None else config
+    if not isinstance(config, config_type):
+        raise TemplateError(f"template {name!r} is built from a {config_type.__name__}, got {type(config).__name__}")
+    path = template_path(data_root, name)
     digest = build_digest(config, installed_anny_version())
     manifest_path = path.parent / "manifest.json"
     if not force and path.exists() and manifest_path.exists():
@@ -74,7 +116,7 @@ def ensure_template(data_root: Path, config: TemplateBuildConfig = TemplateBuild
         if manifest.get("digest") == digest:
             return load_template(path), manifest, False
         log(f"template inputs changed (digest {manifest.get('digest')} -> {digest}): rebuilding")
-    template, manifest = build_anny_7k(config, digest, log=log)
+    template, manifest = build(config, digest, log=log)
     save_template(template, path, manifest)
     return template, manifest, True
 
@@ -206,30 +248,89 @@ def build_anny_7k(config: TemplateBuildConfig, digest: str, log=print) -> tuple[
     return template, manifest
 
 
+def head_component(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(kept, faces): the Anny vertices of the largest connected component (the head without eyeballs and
+    tongue) in their order, and its faces re-indexed into them."""
+    component = body_component(verts, faces)
+    kept = np.unique(component)
+    new_index = np.full(len(verts), -1, dtype=np.int64)
+    new_index[kept] = np.arange(len(kept))
+    return kept, new_index[component]
+
+
+def build_anny_head(config: HeadTemplateBuildConfig, digest: str, log=print) -> tuple[Template, dict]:
+    """The `anny-head` template (see the module doc); the steps of `build_anny_7k` without decimation."""
+    from bliss_core.anny_body import AnnyBodies
+
+    timings = {}
+    t0 = time.perf_counter()
+    heads = AnnyBodies("head")
+    timings["load_anny_s"] = time.perf_counter() - t0
+
+    mean = heads.canonical(heads.mean_adult())["verts"][0]
+    kept, faces = head_component(mean, heads.faces)
+    # from_anny selects the kept vertices: template verts = from_anny @ Anny verts, exactly
+    from_anny = sp.csr_matrix((np.ones(len(kept)), (np.arange(len(kept)), kept)), shape=(len(kept), heads.n_verts))
+    verts = from_anny @ mean
+    weights = from_anny @ heads.dense_weights
+    log(f"Anny's head: kept its largest component, {len(verts)} of {heads.n_verts} vertices, {len(faces)} faces")
+
+    t = time.perf_counter()
+    n_fit, n_test = config.n_regressor_heads, config.n_holdout_heads
+    shapes = heads.sample_shapes(n_fit + n_test, config.seed, config.local_change_scale)
+    all_verts, all_joints = canonical_bodies(heads, shapes, from_anny, config.batch_size, log=log)
+    timings["sample_heads_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    regressor = fit_joint_regressor(all_verts[:n_fit], all_joints[:n_fit], verts,
+                                    min(config.regressor_neighbours, len(verts)), config.regressor_ridge)
+    timings["fit_regressor_s"] = time.perf_counter() - t
+    err = np.linalg.norm(np.stack([regressor @ v for v in all_verts[n_fit:]]) - all_joints[n_fit:], axis=-1)
+    log(f"joint regressor: held-out mean error {err.mean() * 1000:.3f} mm, worst {err.max() * 1000:.2f} mm")
+
+    n_joints = len(heads.bone_labels)
+    template = Template(
+        name=HEAD.name, verts=verts, faces=faces, weights=weights, joint_regressor=regressor,
+        bone_names=tuple(heads.bone_labels), parents=heads.bone_parents, a_pose=np.zeros(n_joints * 3 + 3),
+        from_anny=from_anny, digest=digest)
+    timings["total_s"] = time.perf_counter() - t0
+    manifest = dict(
+        name=HEAD.name, digest=digest, anny_version=heads.version, config=asdict(config),
+        n_verts=len(verts), n_faces=len(faces), n_joints=n_joints, n_anny_verts=heads.n_verts,
+        regressor_heldout_mean_mm=float(err.mean() * 1000), regressor_heldout_p99_mm=float(np.percentile(err, 99) * 1000),
+        regressor_heldout_max_mm=float(err.max() * 1000),
+        regressor_noise_gain_max=float(np.sqrt(np.asarray(regressor.multiply(regressor).sum(1))).max()),
+        timings=timings, built_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    return template, manifest
+
+
 def _offset_mm(decimated: np.ndarray, mapped: np.ndarray) -> dict:
     d = np.linalg.norm(decimated - mapped, axis=1) * 1000
     return dict(mean=float(d.mean()), p99=float(np.percentile(d, 99)), max=float(d.max()))
 
 
-def load_or_build(data_root: Path) -> Template:
-    """The default template, building it on first use."""
-    return ensure_template(Path(data_root))[0]
+def load_or_build(data_root: Path, name: str = DEFAULT_TEMPLATE) -> Template:
+    """The built-in template `name`, building it on first use."""
+    return ensure_template(Path(data_root), name=name)[0]
 
 
-def resolve_template_file(template: str | None, data_root: Path) -> str:
-    """Path of the template file: `template`, or the default anny-7k under `data_root` (built on first use)."""
+def resolve_template_file(template: str | None, data_root: Path, name: str = DEFAULT_TEMPLATE) -> str:
+    """Path of the template file: `template` (a built-in template's name, or a .npz path), or the built-in
+    template `name` under `data_root` (built on first use). A workspace's rounds pass its template's name
+    (`workspace.workspace_template`); the template a round uses must carry that name (`round_steps.start_round`)."""
     from bliss_core.errors import WorkspaceError
 
+    if template in template_names():
+        template, name = None, template
     if template:
         path = Path(template)
         if not path.is_file():
             raise WorkspaceError(f"template file {path} does not exist; build it with `bliss template build` "
                                  "or pass the path of a template .npz")
         return str(path.resolve())
-    path = template_path(data_root)
+    path = template_path(data_root, check_template_name(name))
     if not path.is_file():
         from bliss_core.anny_body import default_cache_dirs
 
         default_cache_dirs(Path(data_root) / "cache")
-        ensure_template(data_root)
+        ensure_template(data_root, name=name)
     return str(path.resolve())

@@ -22,9 +22,8 @@ from typing import Iterable
 
 from . import tables
 from .errors import ConfigError, ScanError, WorkspaceError
-from .plausibility import check_standing_body
-from .scan_io import DEFAULT_MIN_POINTS, check_options, read_scan, sha256_file
-from .workspace import Workspace, _scan_row
+from .scan_io import DEFAULT_MIN_POINTS, check_options, sha256_file
+from .workspace import Workspace, _scan_row, read_workspace_scan
 
 MAX_NAME_LENGTH = 64
 _RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)), *(f"lpt{i}" for i in range(10))}
@@ -85,7 +84,7 @@ def ingest_files(
 
     Each file is hashed; content already in `scans` is a duplicate: with move=True it goes to
     quarantine/ (reason "duplicate"), with move=False it is skipped. Otherwise it is read with
-    `read_scan(units, up_axis, min_points)`: valid files go to scans/, rejected ones to
+    `read_workspace_scan(units, up_axis, min_points)`: valid files go to scans/, rejected ones to
     quarantine/ with a `.reason.txt`. move=False copies and leaves the original in place.
     Missing paths and files already inside scans/ or quarantine/ are skipped.
 
@@ -126,8 +125,8 @@ def ingest_files(
                 row.update(status="quarantined", reason="duplicate")
             else:
                 try:
-                    scan = read_scan(src, units, up_axis, min_points=min_points)
-                    check_standing_body(scan.points, src)  # one person, upright
+                    # plausible for the workspace's template; a body: one person, upright
+                    scan = read_workspace_scan(ws, src, units, up_axis, min_points=min_points)
                     row.update(status="ok", n_points=scan.n_points, units=scan.units, up_axis=scan.up_axis)
                     message = f"{scan.n_points} points, units {scan.units}, {scan.up_axis} up"
                 except ScanError as exc:
@@ -173,7 +172,7 @@ def reingest_quarantined(
         src = ws.root / row["path"]
         now = _utc(now)
         try:
-            scan = read_scan(src, units, up_axis, min_points=min_points)
+            scan = read_workspace_scan(ws, src, units, up_axis, min_points=min_points, check_subject=False)
         except ScanError as exc:
             _write_reason(src, exc.reason, str(exc), src, row["sha256"], now)
             row.update(reason=exc.reason, units=units or "", up_axis=up_axis or "")

@@ -28,7 +28,7 @@ from bliss_core.scan_steps import evaluate_scan, prepare_pair, register_scan, sc
 from bliss_core.selection import accept, threshold
 from bliss_core.template_build import resolve_template_file
 from bliss_core.threads import set_compute_threads
-from bliss_core.workspace import Workspace
+from bliss_core.workspace import Workspace, workspace_template
 
 __all__ = ["decide", "register_and_score", "round_threshold", "run_round"]
 
@@ -40,7 +40,7 @@ def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, te
     """Run (or finish) round `number` of the workspace (a folder); returns its `rounds` row.
 
     config: a BlissConfig (or its dict); map_fn(f, items) applies a per-scan step to every scan (default: one
-    after the other); template: path of the template .npz (default: anny-7k under the data root).
+    after the other); template: path of the template .npz (default: the workspace's template under the data root).
     """
     t_start = time.perf_counter()
     cfg = BlissConfig.coerce(config)
@@ -48,7 +48,7 @@ def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, te
     log = log or _LOG
     set_compute_threads(cfg.torch_threads)
     per_scan = dict(models=models or ModelCache(), log=log)
-    plan = start_round(ws, number, cfg, resolve_template_file(template, data_root()), log=log)
+    plan = start_round(ws, number, cfg, resolve_template_file(template, data_root(), workspace_template(ws)), log=log)
     timings = {}
     clock = RoundClock(RoundPaths.of(ws, number).dir / "attempts.json", t_start)  # seconds over all attempts
 

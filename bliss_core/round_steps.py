@@ -24,9 +24,10 @@ from bliss_core.plan import RoundPlan, plan_round
 from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
                                     sha256_arrays, utc_now, write_json)
 from bliss_core.selection import usable_pairs
+from bliss_core.workspace import check_template_name, workspace_template
 from bliss_core.workspace_repair import snapshot_round
 
-__all__ = ["check_plan", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
+__all__ = ["check_plan", "check_registrations", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
            "start_round"]
 
 _LOG = logging.getLogger("bliss")
@@ -55,8 +56,16 @@ def start_round(ws, number: int, cfg: BlissConfig, template_path: str, *, log=No
     plan = plan_round(scans, regs, number, truth_ids=truth)
     check_plan(plan, cfg, number)
     template = load_template(Path(template_path))
+    check_template_name(ws, template.name, what=f"template file {template_path}",
+                        todo=f"leave --template out (the workspace's own template is used), or pass a template file "
+                             f"of {workspace_template(ws)!r}")
+    check_registrations(ws, regs, template)
     paths = RoundPaths.of(ws, number)
     old = read_json(paths.info)
+    if old and old.get("template", {}).get("name", template.name) != template.name:
+        raise WorkspaceError(f"round {number} of {ws.root} was started with template {old['template']['name']!r} "
+                             f"({paths.info}), now {template.name!r}; a round keeps its template: finish it with "
+                             f"{old['template']['name']!r} or use another workspace")
     if old and old.get("status") == "complete" and old.get("config_digest") != cfg.digest():
         raise ConfigError(f"round {number} of {ws.root} is complete with other settings (config digest "
                           f"{old.get('config_digest')}, now {cfg.digest()}); a completed round is never redone "
@@ -75,6 +84,20 @@ def start_round(ws, number: int, cfg: BlissConfig, template_path: str, *, log=No
         f"{len(plan.eval)} held-out scans with ground truth" + (" (resuming)" if old else ""))
     return dict(round=number, **plan.to_dict(), config_digest=cfg.digest(), resumed=old is not None,
                 complete=info["status"] == "complete")
+
+
+def check_registrations(ws, regs: pd.DataFrame, template) -> None:
+    """Raise WorkspaceError when a registration in the `registrations` table is not in `template`'s topology
+    (registered with another template: its vertex count differs)."""
+    n_values = regs["verts"].map(len) if len(regs) else pd.Series([], dtype=int)
+    wrong = regs[n_values != 3 * template.n_verts]
+    if len(wrong):
+        sizes = " or ".join(str(n) for n in sorted({len(v) // 3 for v in wrong["verts"]}))
+        raise WorkspaceError(
+            f"{len(wrong)} registration(s) in {ws.table_path('registrations')} (scan(s) "
+            f"{', '.join(wrong['scan_id'].head(5))}{'...' if len(wrong) > 5 else ''}) have {sizes} vertices, but the "
+            f"workspace's template {template.name!r} has {template.n_verts}: they were registered with another "
+            f"template; remove those rows (or register those scans again with {template.name!r}) and run again")
 
 
 def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:

@@ -11,13 +11,14 @@ Every rejection raises one `ScanError` whose `reason` is one of REASONS:
   empty             no points
   non_finite        NaN or infinite coordinates
   too_few_points    fewer than `min_points` points
-  implausible_size  body height not 0.5-2.5 m (or 500-2500 mm), in the given or detected units
+  implausible_size  height not 0.5-2.5 m (or 500-2500 mm) for a body, 0.12-0.6 m for a head (the workspace
+                    template's `scan_height_range_m`), in the given or detected units
 Ingest and `bliss register` also refuse what is not one person standing upright (bliss_core.plausibility):
   not_a_body        two people, an object, a sphere, a box
   upside_down       the narrow end (a head) on the floor, the wide one (feet) at the top
 
 Units and up axis are detected unless given: the height (robust extent along the up axis) decides
-metres (0.5-2.5) or millimetres (500-2500); the up axis is whichever of y and z has the larger
+metres (0.5-2.5 for a body) or millimetres (500-2500); the up axis is whichever of y and z has the larger
 extent, positive direction up. A y-up scan is rotated +90 degrees about x, so file y becomes z.
 The floor is the FLOOR_PERCENTILE of z (robust to a few stray points below the feet); x and y are
 only scaled and rotated, not re-centred.
@@ -103,12 +104,14 @@ def sha256_file(path, chunk_size: int = 1 << 20) -> str:
 
 
 def read_scan(path, units: str | None = None, up_axis: str | None = None, *,
-              min_points: int = DEFAULT_MIN_POINTS) -> Scan:
+              min_points: int = DEFAULT_MIN_POINTS, height_range_m: tuple[float, float] = HEIGHT_RANGE_M) -> Scan:
     """Read, validate and normalise one scan file.
 
     units: "m" or "mm" to override detection (the height must still be plausible in them).
     up_axis: "z" or "y" to override detection.
     min_points: fewer points than this is a `too_few_points` rejection.
+    height_range_m: the plausible height in metres (a body's by default; a workspace passes its template's,
+        `workspace.read_workspace_scan`).
     Raises ScanError (see REASONS) or ConfigError for an invalid argument.
     """
     check_options(units, up_axis)
@@ -116,7 +119,7 @@ def read_scan(path, units: str | None = None, up_axis: str | None = None, *,
     raw = read_points(path)  # (P, 3) float64, file frame
     sha = sha256_file(path)
     _validate(raw, path, min_points)
-    matrix, units, up_axis = _pipeline_transform(raw, path, units, up_axis)
+    matrix, units, up_axis = _pipeline_transform(raw, path, units, up_axis, height_range_m)
     points = transform_points(matrix, raw).astype(np.float32)
     points.setflags(write=False)
     matrix.setflags(write=False)
@@ -275,11 +278,12 @@ def _bounded(values: np.ndarray) -> np.ndarray:
     return subsample_points(values)
 
 
-def _pipeline_transform(points: np.ndarray, path: Path, units: str | None, up_axis: str | None):
+def _pipeline_transform(points: np.ndarray, path: Path, units: str | None, up_axis: str | None,
+                        height_range_m: tuple[float, float]):
     if up_axis is None:
         up_axis = max(UP_AXES, key=lambda a: robust_extent(points[:, _AXIS[a]]))
     height = robust_extent(points[:, _AXIS[up_axis]])  # file units
-    lo, hi = HEIGHT_RANGE_M
+    lo, hi = height_range_m
     if units is None:
         units = next((u for u, s in UNITS.items() if lo <= height * s <= hi), None)
         if units is None:

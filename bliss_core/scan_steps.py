@@ -207,8 +207,8 @@ def register_file(ws, number: int, scan_path: str, out_dir: str, stem: str, unit
     OUT/<stem>.canonical.ply and OUT/<stem>.posed.ply (template topology and vertex order; the posed one
     in the scan's own frame, in metres). Returns the scan's row of registrations.parquet
     (`tables.REGISTER_OUTPUT`)."""
-    from bliss_core.plausibility import check_standing_body
-    from bliss_core.scan_io import UNITS, read_scan
+    from bliss_core.scan_io import UNITS
+    from bliss_core.workspace import read_workspace_scan
 
     t0 = time.perf_counter()
     models = models or ModelCache()
@@ -219,8 +219,7 @@ def register_file(ws, number: int, scan_path: str, out_dir: str, stem: str, unit
                chamfer_mm=math.nan, fit_chamfer_mm=math.nan, converged=False, betas=[], pose=[], to_pipeline=[],
                units="", canonical_path="", posed_path="", round=number, model_version=version)
     try:
-        scan = read_scan(scan_path, units, up_axis, min_points=100)
-        check_standing_body(scan.points, scan_path)
+        scan = read_workspace_scan(ws, scan_path, units, up_axis, min_points=100)
         row.update(sha256=scan.sha256, units=scan.units, to_pipeline=scan.to_pipeline.ravel().tolist())
         reg, chamfer_mm = _register_and_score(models.round_model(ws, number), scan.points, cfg)
     except BlissError as exc:

@@ -2,7 +2,8 @@
 
 A workspace is one folder:
 
-    workspace.json   format marker and version
+    workspace.json   format marker and version, and the template the workspace registers to ("template";
+                     absent in workspaces made before there was a choice: the default anny-7k)
     inbox/           new scan files waiting for ingest
     scans/           accepted scan files, `<scan_id><ext>`
     quarantine/      rejected files, `<scan_id><ext>` + `<scan_id><ext>.reason.txt`
@@ -28,6 +29,7 @@ from . import tables
 from .errors import ConfigError, ScanError, WorkspaceError
 from .locks import round_lock, workspace_lock  # noqa: F401 - part of this module's interface
 from .scan_io import Scan, read_scan, sha256_file
+from .template import DEFAULT_TEMPLATE
 
 FORMAT_VERSION = 1
 MARKER = "workspace.json"
@@ -84,18 +86,25 @@ class Workspace:
         return self.tables_dir / f"{name}.parquet"
 
     @classmethod
-    def create(cls, root) -> "Workspace":
-        """Make (or complete) a workspace at `root`; idempotent. Returns it."""
+    def create(cls, root, template: str | None = None) -> "Workspace":
+        """Make (or complete) a workspace at `root`; idempotent. Returns it.
+
+        template: the name of the template its scans are registered to (a new workspace records it in
+        workspace.json; default anny-7k). An existing workspace must already use that template."""
         ws = cls(root)
         if ws.root.exists() and not ws.root.is_dir():
             raise WorkspaceError(f"cannot create a workspace at {ws.root}: it is a file; choose a folder")
+        if template is not None and (not isinstance(template, str) or not template):
+            raise ConfigError(f"template must be a template name such as {DEFAULT_TEMPLATE!r}, got {template!r}")
         ws.root.mkdir(parents=True, exist_ok=True)
         marker = ws.root / MARKER
         if marker.exists():
             _check_marker(marker)
+            if template is not None:
+                check_template_name(ws, template, what=f"template {template!r}")
         else:
             info = {"format": "bliss-workspace", "version": FORMAT_VERSION,
-                    "created_at": datetime.now(timezone.utc).isoformat()}
+                    "created_at": datetime.now(timezone.utc).isoformat(), "template": template or DEFAULT_TEMPLATE}
             with tables.atomic_open(marker) as f:
                 f.write((json.dumps(info, indent=2) + "\n").encode())
         for d in ws.dirs:
@@ -130,6 +139,44 @@ def _check_marker(marker: Path) -> None:
             f"workspace {marker.parent} has format version {version}, newer than this bliss "
             f"({FORMAT_VERSION}); upgrade bliss"
         )
+
+
+def workspace_template(ws: Workspace) -> str:
+    """Name of the template the workspace registers to (workspace.json "template"; anny-7k without it)."""
+    marker = ws.root / MARKER
+    _check_marker(marker)
+    name = json.loads(marker.read_text()).get("template", DEFAULT_TEMPLATE)
+    if not isinstance(name, str) or not name:
+        raise WorkspaceError(f"workspace marker {marker}: \"template\" must be a template name such as "
+                             f"{DEFAULT_TEMPLATE!r}, got {name!r}; correct it (or remove it for {DEFAULT_TEMPLATE})")
+    return name
+
+
+def read_workspace_scan(ws: Workspace, path, units: str | None = None, up_axis: str | None = None, *,
+                        min_points: int, check_subject: bool = True) -> Scan:
+    """`read_scan` of a file for this workspace: the height must be plausible for its template's subject (a
+    body or a head, `template_profile`); with `check_subject`, a body must also be one person standing upright
+    (`plausibility.check_standing_body`)."""
+    from .plausibility import check_standing_body
+    from .template_profile import profile_of
+
+    profile = profile_of(workspace_template(ws))
+    scan = read_scan(path, units, up_axis, min_points=min_points, height_range_m=profile.scan_height_range_m)
+    if check_subject and profile.check_standing:
+        check_standing_body(scan.points, path)
+    return scan
+
+
+def check_template_name(ws: Workspace, name: str, *, what: str, todo: str | None = None) -> None:
+    """Raise WorkspaceError unless `name` is the workspace's template. what: the thing that carries `name`
+    (a template file, a registration); todo: what to do instead (default: use the workspace's template or
+    another workspace)."""
+    expected = workspace_template(ws)
+    if name != expected:
+        raise WorkspaceError(
+            f"{what} is for template {name!r}, but workspace {ws.root} registers to {expected!r} "
+            f"({ws.root / MARKER}); " + (todo or f"use {expected!r} here, or a workspace of its own for {name!r} "
+                                                  f"(`bliss init DIR --template {name}`)"))
 
 
 def inbox_files(ws: Workspace) -> list[Path]:
@@ -180,7 +227,8 @@ def load_scan(ws: Workspace, scan_id: str, *, min_points: int = 1) -> Scan:
     changed = WorkspaceError(f"scan file {path} changed since it was ingested (sha256 differs); "
                              "restore it or re-ingest it")
     try:
-        scan = read_scan(path, row["units"] or None, row["up_axis"] or None, min_points=min_points)
+        scan = read_workspace_scan(ws, path, row["units"] or None, row["up_axis"] or None, min_points=min_points,
+                                   check_subject=False)
     except ScanError:
         if sha256_file(path) != row["sha256"]:
             raise changed from None

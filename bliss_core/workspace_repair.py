@@ -17,8 +17,8 @@ import pandas as pd
 
 from . import tables
 from .errors import BlissError, ScanError
-from .scan_io import read_scan, sha256_file
-from .workspace import Workspace
+from .scan_io import DEFAULT_MIN_POINTS, sha256_file
+from .workspace import Workspace, read_workspace_scan
 
 SNAPSHOT_TABLES = ("registrations", "scans")
 
@@ -152,7 +152,7 @@ def _rebuild_scans(ws, frames, complete):
                    ingested_at=datetime.fromtimestamp(p.stat().st_mtime, timezone.utc))
         if status == "ok":
             try:
-                scan = read_scan(p)
+                scan = read_workspace_scan(ws, p, min_points=DEFAULT_MIN_POINTS, check_subject=False)
                 row.update(n_points=scan.n_points, units=scan.units, up_axis=scan.up_axis)
             except ScanError as exc:
                 lost.append(f"{rel} is in scans/ but no longer reads ({exc.reason}); it is recorded as quarantined")

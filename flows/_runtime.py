@@ -18,11 +18,13 @@ from bliss_core.round_store import RoundPaths, read_json
 from bliss_core.workspace import Workspace
 
 
-def resolve_template(template: str | None) -> str:
-    """Path of the template file: `template`, or the default anny-7k under the data root (built on first use)."""
+def resolve_template(template: str | None, workspace: str) -> str:
+    """Path of the template file: `template`, or the workspace's built-in template (workspace.json; anny-7k
+    without it) under the data root (built on first use)."""
     from bliss_core.template_build import resolve_template_file
+    from bliss_core.workspace import Workspace, workspace_template
 
-    return resolve_template_file(template, data_root())
+    return resolve_template_file(template, data_root(), workspace_template(Workspace.open(workspace)))
 
 
 def prepare_flow_process() -> None:

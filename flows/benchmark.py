@@ -40,7 +40,7 @@ from bliss_core.report import machine_info
 from bliss_core.round_store import RoundPaths, read_json, utc_now, write_json
 from bliss_core.tables import EVALUATIONS
 from bliss_core.threads import set_compute_threads
-from bliss_core.workspace import Workspace
+from bliss_core.workspace import Workspace, workspace_template
 from flows._runtime import artifact_key, completed_rounds, resolve_template
 from flows.bootstrap import bootstrap
 from flows.round import round_flow
@@ -152,7 +152,7 @@ def prepare_arm(workspace: str, arm_dir: str, arm_name: str, setup: str, fractio
         link = arm / sub
         if not link.exists():
             link.symlink_to(getattr(src, f"{sub}_dir").resolve(), target_is_directory=True)
-    ws = Workspace.create(arm)
+    ws = Workspace.create(arm, template=workspace_template(src))  # the arm registers to the source's template
     scans = tables.read_table(src.table_path("scans"), tables.SCANS)
     regs = tables.read_table(src.table_path("registrations"), tables.REGISTRATIONS)
     regs = regs[regs["source"] == "manual"]  # the arm starts from the manual registrations only
@@ -649,7 +649,7 @@ def benchmark(workspace: str, scale: str = "small", arms: list[str] | None = Non
     if unknown:
         raise ConfigError(f"unknown benchmark arm(s) {unknown}; known: {names}")
     chosen = [a for a in all_arms if not arms or a.name in arms]
-    template = resolve_template(template)
+    template = resolve_template(template, workspace)
     t0 = time.perf_counter()
     ran = []
     if not report_only:

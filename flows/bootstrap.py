@@ -36,7 +36,7 @@ def bootstrap(workspace: str, rounds: int | None = None, config: dict | None = N
     prepare_flow_process()
     ws = Workspace.open(workspace)
     workspace = str(ws.root)
-    template = resolve_template(template)
+    template = resolve_template(template, workspace)
     done = completed_rounds(ws)
     start = (done[-1] + 1) if done else 1
     if done:

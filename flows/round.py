@@ -45,14 +45,14 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     """Run (or finish) round `number` of the workspace; returns its `rounds` row.
 
     config: BlissConfig settings as a dict (missing ones take their defaults); template: path of the
-    template .npz (default: anny-7k under the data root).
+    template .npz (default: the workspace's template, workspace.json, under the data root).
     """
     t_start = time.perf_counter()
     cfg = BlissConfig.coerce(config)  # bad settings fail here, before any work
     log = get_run_logger()
     ws = Workspace.open(workspace)
     workspace = str(ws.root)
-    plan = start_round(workspace, number, cfg.to_dict(), resolve_template(template))
+    plan = start_round(workspace, number, cfg.to_dict(), resolve_template(template, workspace))
     timings = {}
     clock = RoundClock(RoundPaths.of(ws, number).dir / "attempts.json", t_start)  # seconds over all attempts
 

@@ -187,7 +187,8 @@ def test_same_content_is_not_processed_twice(ws, tmp_path, monkeypatch):
     data = first.read_bytes()
     ingest_files(ws, [first], now=NOW)
     calls = []
-    monkeypatch.setattr(ingest, "read_scan", lambda *a, **k: calls.append(a) or read_scan(*a, **k))
+    read = ingest.read_workspace_scan  # the validation ingest runs (read_scan with the workspace template's checks)
+    monkeypatch.setattr(ingest, "read_workspace_scan", lambda *a, **k: calls.append(a) or read(*a, **k))
 
     again = tmp_path / "in" / "alice_copy.ply"
     again.write_bytes(data)

@@ -14,7 +14,9 @@ each ray is a raw return; realistic defects are then applied, one helper per eff
    inserted at random places in the point order;
 7. a floor cut (z below 5 mm removed).
 
-Occlusion holes (soles, top of the head, armpits, crotch, inner arms) come from the geometry alone. Every
+Occlusion holes (soles, top of the head, armpits, crotch, inner arms) come from the geometry alone. The head
+scanner (`scanner_config.HEAD_SCANNER`) is the same machine with a ring of single heads at face height and one
+more head above the axis looking down (`top_head_height_m`); a head stands with its neck's cut on the floor. Every
 surface point keeps its ground truth: hit triangle, barycentric coordinates of the noise-free point, triangle
 normal, head id. All randomness comes from the caller's generator; open3d ray casting is deterministic, so the
 same seed gives the same scan whatever the thread count.
@@ -149,6 +151,30 @@ def _head_rays(config: ScannerConfig, step_deg: float) -> tuple[np.ndarray, np.n
     rays[:, :, 3:] = dirs.reshape(len(origins), n_per_head, 3)
     head_ids = np.repeat(np.arange(len(origins)), n_per_head)
     return rays.reshape(-1, 6), head_ids
+
+
+def _top_head_rays(config: ScannerConfig, step_deg: float, head_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ray grid of the head above the axis looking down (`top_head_height_m`), like a tower head's with
+    forward = -z, right = +x and up = +y: dir = cos(el) (cos(yaw) (-z) + sin(yaw) x) + sin(el) y."""
+    h_fov, v_fov = np.radians(config.fov_deg)
+    step = np.radians(step_deg)
+    yaw = np.arange(-h_fov / 2, h_fov / 2 + 1e-12, step)  # (Y,)
+    el = np.arange(-v_fov / 2, v_fov / 2 + 1e-12, step)  # (E,)
+    ce, cy = np.cos(el)[:, None], np.cos(yaw)[None, :]  # (E,1), (1,Y)
+    dirs = np.stack(np.broadcast_arrays(ce * np.sin(yaw)[None, :], np.sin(el)[:, None], -ce * cy), axis=-1)
+    rays = np.empty((dirs.shape[0] * dirs.shape[1], 6), dtype=np.float32)
+    rays[:, :3] = (0.0, 0.0, config.top_head_height_m)
+    rays[:, 3:] = dirs.reshape(-1, 3)
+    return rays, np.full(len(rays), head_id)
+
+
+def _all_rays(config: ScannerConfig, step_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The tower heads' rays (`_head_rays`), then the top head's when there is one (its id the last)."""
+    rays, head_ids = _head_rays(config, step_deg)
+    if config.top_head_height_m is None:
+        return rays, head_ids
+    top, top_ids = _top_head_rays(config, step_deg, config.n_heads - 1)
+    return np.concatenate([rays, top]), np.concatenate([head_ids, top_ids])
 
 
 def _build_scene(verts: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
@@ -301,7 +327,7 @@ def _auto_step(scene, config, gains, field, n_surface: int, threads: int) -> flo
     A pilot grid at step s0 gives expected survivors S0; the count scales as 1/step^2, so
     step = s0 sqrt(S0 / (oversample n_surface)).
     """
-    rays, head_ids = _head_rays(config, _PILOT_STEP_DEG)
+    rays, head_ids = _all_rays(config, _PILOT_STEP_DEG)
     pilot = _cast(scene, rays, head_ids, threads)
     expected = _keep_prob(pilot, config, gains, field).sum()
     if expected <= 0:
@@ -331,7 +357,7 @@ def scan_mesh(verts, faces, config: ScannerConfig, rng: np.random.Generator, *, 
     n_surface = config.target_points - n_uniform - n_cluster
     step = config.angular_step_deg or _auto_step(scene, config, gains, field, n_surface, threads)
     # 1. raw returns
-    rays, ray_heads = _head_rays(config, step)
+    rays, ray_heads = _all_rays(config, step)
     hits = _cast(scene, rays, ray_heads, threads)
     # 2-4. dropout, density, patches, subsampling
     keep = rng.random(len(hits)) < _keep_prob(hits, config, gains, field)

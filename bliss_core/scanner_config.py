@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from bliss_core.errors import ConfigError
 
-__all__ = ["SCANNER_PRESETS", "STEP_LIMITS_DEG", "ScannerConfig"]
+__all__ = ["HEAD_SCANNER", "SCANNER_PRESETS", "STEP_LIMITS_DEG", "ScannerConfig"]
 
 STEP_LIMITS_DEG = (0.01, 2.0)
 """Range (degrees) of the scanner's angular step: a given one must lie in it; the automatic one is clipped to it."""
@@ -77,6 +77,9 @@ class ScannerConfig:
     patch_radius_m: tuple[float, float] = (0.03, 0.08)
     #: Points with z below this height (metres) are removed, outliers included.
     floor_cut_m: float = 0.005
+    #: Height (metres) of one more head above the body axis (x=y=0) looking straight down, with the towers'
+    #: field of view (the head scanner's crown sensor); None: none (the body scanner).
+    top_head_height_m: float | None = None
 
     def __post_init__(self):
         for name in _RANGE_FIELDS:  # accept lists, store tuples of floats (hashable, frozen)
@@ -88,14 +91,15 @@ class ScannerConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "ScannerConfig":
-        """The named preset ("tiny": 20k points, for tests; "default": 100k), with field overrides."""
+        """The named preset ("tiny": 20k points, for tests; "default": 100k; "head": the head scanner), with
+        field overrides."""
         if name not in SCANNER_PRESETS:
             raise ConfigError(f"unknown scanner preset {name!r}; choose one of {sorted(SCANNER_PRESETS)}")
         return dataclasses.replace(SCANNER_PRESETS[name], **overrides)
 
     @property
     def n_heads(self) -> int:
-        return len(self.tower_azimuths_deg) * self.heads_per_tower
+        return len(self.tower_azimuths_deg) * self.heads_per_tower + (self.top_head_height_m is not None)
 
 
 _RANGE_FIELDS = ("head_height_range_m", "fov_deg", "noise_mm", "head_gain_range", "density_wavelength_m",
@@ -146,6 +150,9 @@ def _check_geometry(cfg):
     _require(step is None or STEP_LIMITS_DEG[0] <= step <= STEP_LIMITS_DEG[1],
              f"angular_step_deg must be None (automatic) or in {STEP_LIMITS_DEG} degrees, got {step!r}")
     _require(1.0 <= cfg.oversample <= 10.0, f"oversample must be in [1, 10], got {cfg.oversample}")
+    top = cfg.top_head_height_m
+    _require(top is None or (isinstance(top, (int, float)) and 0.1 <= top <= 5.0),
+             f"top_head_height_m must be None (no top head) or a height in [0.1, 5] m, got {top!r}")
 
 
 def _check_effects(cfg):
@@ -168,7 +175,20 @@ def _check_effects(cfg):
 
 _CHECKS = (_check_counts, _check_geometry, _check_effects)
 
+HEAD_SCANNER = ScannerConfig(
+    # a head scan stands like a body scan: the neck's cut on the floor z=0, the chin ~7 cm above it, the eyes
+    # ~15 cm, the crown ~27 cm. Eight sensors in a ring at face height, 0.5 m from the axis, and one 0.75 m
+    # above the floor looking down at the crown. Nothing looks up: no returns under the chin; the ear canals,
+    # behind the ears and the nostrils are occluded.
+    target_points=30_000, tower_azimuths_deg=tuple(range(0, 360, 45)), tower_radius_m=0.5, heads_per_tower=1,
+    head_height_range_m=(0.15, 0.15), head_tilt_deg=0.0, fov_deg=(50.0, 60.0), top_head_height_m=0.75,
+    noise_mm=(1.0, 2.0), density_wavelength_m=(0.05, 0.2), outlier_uniform_fraction=0.001,
+    outlier_cluster_fraction=0.001, outlier_cluster_size=10, outlier_offset_m=(0.005, 0.02),
+    outlier_cluster_spread_m=0.005, patch_rate=1.0, patch_radius_m=(0.01, 0.025))
+"""The head scanner: head and neck only, 1-2 mm noise, holes under the chin, in the ears and nostrils."""
+
 SCANNER_PRESETS: dict[str, ScannerConfig] = {
     "tiny": ScannerConfig(target_points=20_000),
     "default": ScannerConfig(),
+    "head": HEAD_SCANNER,
 }

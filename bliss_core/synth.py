@@ -9,6 +9,11 @@ Scans are assigned to the splits of the method (registered_pca, registered_defor
 scans of the two registered splits also get a `manual` row in the `registrations` table: in a real
 collection an artist would have made them.
 
+A collection for the `anny-head` template (the workspace's template decides) is a head collection: Anny's
+head and neck with realistic face shapes (the same calibrated phenotypes and local changes, 142 of which move
+the head), held almost still (`HeadPoseSampling`), captured by the head scanner (`scanner_config.HEAD_SCANNER`);
+its presets (`HEAD_PRESETS`) have the body presets' split sizes with fewer points per scan.
+
 Generation is deterministic for a seed (scan i depends only on (seed, i)) and resumable: scans already
 recorded in the workspace are kept and skipped.
 """
@@ -24,6 +29,7 @@ import numpy as np
 from bliss_core import skinning
 from bliss_core.errors import ConfigError
 from bliss_core.template import Template
+from bliss_core.template_profile import profile_of
 
 SPLITS = ("registered_pca", "registered_deform", "eval", "unregistered")
 
@@ -68,10 +74,30 @@ class PoseSampling:
     placement_sd_m: float = 0.05  # horizontal offset of the body from the scanner's axis
 
 
-def preset(name: str) -> SynthPreset:
-    if name not in PRESETS:
-        raise ConfigError(f"unknown synthetic preset {name!r}; choose one of {', '.join(PRESETS)}")
-    return PRESETS[name]
+HEAD_PRESETS = {
+    "tiny": SynthPreset(12, 4, 4, 6, 8_000),  # tests
+    "small": SynthPreset(20, 20, 30, 100, 30_000),  # the demo (`bliss demo --template anny-head`)
+    "paper": SynthPreset(100, 100, 229, 800, 30_000),  # the paper's protocol on heads
+}
+
+
+@dataclass(frozen=True)
+class HeadPoseSampling:
+    """Head-scanner poses: a person seated in the ring, facing it, holding still (degrees; normal spreads)."""
+
+    yaw_sd: float = 10.0  # of the whole head and neck about the vertical
+    neck_sd: float = 3.0  # per axis, for each of the three neck bones
+    head_sd: float = 4.0  # per axis
+    jaw_open_sd: float = 1.5  # |N(0, sd)|: the mouth a little open or closed
+    placement_sd_m: float = 0.01  # horizontal offset of the head from the scanner's axis
+
+
+def preset(name: str, subject: str = "body") -> SynthPreset:
+    """The preset `name` of a body collection, or of a head collection (`subject` "head")."""
+    presets = HEAD_PRESETS if subject == "head" else PRESETS
+    if name not in presets:
+        raise ConfigError(f"unknown synthetic preset {name!r}; choose one of {', '.join(presets)}")
+    return presets[name]
 
 
 def split_of(index: int, sizes: dict[str, int]) -> str:
@@ -106,6 +132,19 @@ def sample_pose(bone_names, rng: np.random.Generator, p: PoseSampling = PoseSamp
         rot[idx(f"lowerleg01.{side}"), 0] = deg(abs(rng.normal(0.0, p.knee_flexion_sd)))
     for bone in ("spine01", "spine02", "spine03", "spine04", "spine05", "neck01", "neck02", "neck03", "head"):
         rot[idx(bone)] = deg(rng.normal(0.0, p.spine_sd, 3))
+    return skinning.pack_pose(rot, np.zeros(3))
+
+
+def sample_head_pose(bone_names, rng: np.random.Generator, p: HeadPoseSampling = HeadPoseSampling()) -> np.ndarray:
+    """A head-scanner pose (see `HeadPoseSampling`) as a pose vector; the face's expression bones stay still."""
+    rot = np.zeros((len(bone_names), 3))
+    idx = bone_names.index
+    deg = np.radians
+    rot[idx("root"), 2] = deg(rng.normal(0.0, p.yaw_sd))
+    for bone in ("neck01", "neck02", "neck03"):
+        rot[idx(bone)] = deg(rng.normal(0.0, p.neck_sd, 3))
+    rot[idx("head")] = deg(rng.normal(0.0, p.head_sd, 3))
+    rot[idx("jaw"), 0] = deg(abs(rng.normal(0.0, p.jaw_open_sd)))  # +x rotation lowers the chin
     return skinning.pack_pose(rot, np.zeros(3))
 
 
@@ -144,17 +183,27 @@ class SynthGenerator:
     """Generates the scans of one collection (anny loaded once, bodies in small batches)."""
 
     def __init__(self, template: Template, preset: SynthPreset, seed: int, scanner_config=None,
-                 pose_sampling: PoseSampling = PoseSampling()):
+                 pose_sampling: PoseSampling | HeadPoseSampling | None = None):
+        """The template's profile decides the subject (a body or a head), hence the Anny model, the pose
+        sampling (default `PoseSampling` or `HeadPoseSampling`) and the scanner (default the 4-tower body
+        scanner or `HEAD_SCANNER`, at the preset's point count)."""
+        import dataclasses
+
         from bliss_core.anny_body import AnnyBodies
-        from bliss_core.scanner_config import ScannerConfig
+        from bliss_core.scanner_config import HEAD_SCANNER, ScannerConfig
         from bliss_core.template_build import body_component
 
-        self.template, self.preset, self.seed, self.pose_sampling = template, preset, seed, pose_sampling
-        self.bodies = AnnyBodies()
-        self.scanner_config = scanner_config or ScannerConfig(target_points=preset.target_points)
+        subject = profile_of(template.name).subject
+        self.template, self.preset, self.seed = template, preset, seed
+        self.sample_pose = sample_head_pose if subject == "head" else sample_pose
+        self.pose_sampling = pose_sampling or (HeadPoseSampling() if subject == "head" else PoseSampling())
+        self.bodies = AnnyBodies(subject)
+        self.scanner_config = scanner_config or (
+            dataclasses.replace(HEAD_SCANNER, target_points=preset.target_points) if subject == "head"
+            else ScannerConfig(target_points=preset.target_points))
         self.shapes = self.bodies.sample_shapes(preset.n_scans, seed)
         mean = self.bodies.canonical(self.bodies.mean_adult())["verts"][0]
-        self.scan_faces = body_component(mean, self.bodies.faces)  # scan the body, not the eyeballs
+        self.scan_faces = body_component(mean, self.bodies.faces)  # scan the body (or head), not the eyeballs
 
     def generate(self, indices: list[int]) -> list[SynthBody]:
         from bliss_core.scanner import scan_mesh
@@ -164,7 +213,7 @@ class SynthGenerator:
         out = []
         for k, i in enumerate(indices):
             rng = np.random.default_rng([self.seed, i])
-            pose = sample_pose(list(self.template.bone_names), rng, self.pose_sampling)
+            pose = self.sample_pose(list(self.template.bone_names), rng, self.pose_sampling)
             transforms = global_transforms(pose, canon["joints"][k], self.template.parents)
             posed_anny = self.bodies.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1], transforms)[0]
             shift = place_on_floor(posed_anny, rng, self.pose_sampling.placement_sd_m)
@@ -212,11 +261,11 @@ def synthesize_collection(root: Path, template: Template, preset_name: str, seed
     from bliss_core.ingest import ingest_files
     from bliss_core.workspace import Workspace
 
-    sizes = preset(preset_name)
-    ws = Workspace.create(root)
+    sizes = preset(preset_name, profile_of(template.name).subject)
+    ws = Workspace.create(root, template=template.name)  # an existing workspace must use this template
     done = set(tables.read_table(ws.table_path("scans"), tables.SCANS).query("status == 'ok'")["scan_id"])
     todo = [i for i in range(sizes.n_scans) if scan_id_of(i) not in done]
-    log(f"synthetic collection {preset_name!r} (seed {seed}) in {ws.root}: {sizes.n_scans} scans "
+    log(f"synthetic collection {preset_name!r} (seed {seed}, template {template.name}) in {ws.root}: {sizes.n_scans} scans "
         f"({', '.join(f'{k} {v}' for k, v in sizes.split_sizes().items())}), {len(done)} already there")
     t0 = time.perf_counter()
     scan_seconds = []

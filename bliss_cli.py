@@ -28,16 +28,34 @@ def _setup_caches() -> None:
     default_cache_dirs(data_root() / "cache")
 
 
-def _template(force: bool = False):
+def _template(name: str | None = None, force: bool = False):
+    """(template, manifest, built_now) of the built-in template `name` (default anny-7k), built if needed."""
     _setup_caches()
+    from bliss_core.template import DEFAULT_TEMPLATE
     from bliss_core.template_build import ensure_template
 
-    return ensure_template(data_root(), force=force)
+    return ensure_template(data_root(), name=name or DEFAULT_TEMPLATE, force=force)
+
+
+def _template_name(args, root: Path) -> str:
+    """The built-in template a command that makes a workspace uses: --template NAME, else the existing
+    workspace's (workspace.json), else anny-7k."""
+    from bliss_core.errors import ConfigError
+    from bliss_core.template import DEFAULT_TEMPLATE
+    from bliss_core.template_profile import template_names
+    from bliss_core.workspace import MARKER, Workspace, workspace_template
+
+    if args.template:
+        if args.template not in template_names():
+            raise ConfigError(f"--template {args.template!r}: a synthetic collection needs a built-in template, one "
+                              f"of {', '.join(template_names())}")
+        return args.template
+    return workspace_template(Workspace(root)) if (Path(root) / MARKER).is_file() else DEFAULT_TEMPLATE
 
 
 def cmd_template_build(args) -> int:
     t = time.perf_counter()
-    template, manifest, built = _template(force=args.force)
+    template, manifest, built = _template(args.name, force=args.force)
     verb = "built" if built else "up to date (inputs unchanged; --force rebuilds)"
     print(f"template {template.name} {verb}: {template.n_verts} vertices, {len(template.faces)} faces, "
           f"{template.n_joints} joints, joint regressor held-out error {manifest['regressor_heldout_mean_mm']:.3f} mm "
@@ -51,7 +69,7 @@ def cmd_template_export(args) -> int:
 
     from bliss_core.template import template_arrays
 
-    template, _, _ = _template()
+    template, _, _ = _template(args.name)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     mesh_path = out / f"{template.name}.ply"
@@ -60,22 +78,24 @@ def cmd_template_export(args) -> int:
     np.savez_compressed(arrays_path, **template_arrays(template))
     print(f"wrote {mesh_path} (canonical mesh, template vertex order) and {arrays_path} (verts, faces, weights, "
           f"bone_names, parents, a_pose, joint_regressor_* and from_anny_* as CSR arrays: "
-          f"from_anny maps Anny's 13,718 vertices to the template)")
+          f"from_anny maps Anny's {template.from_anny.shape[1]:,} vertices to the template)")
     return 0
 
 
 def cmd_init(args) -> int:
     from bliss_core.workspace import Workspace
 
-    ws = Workspace.create(args.workspace)
-    print(f"workspace ready at {ws.root} (drop scans into {ws.inbox_dir} or run `bliss ingest`)")
+    ws = Workspace.create(args.workspace, template=args.template)
+    from bliss_core.workspace import workspace_template
+
+    print(f"workspace ready at {ws.root}, template {workspace_template(ws)} (drop scans into {ws.inbox_dir} or run `bliss ingest`)")
     return 0
 
 
 def cmd_synth(args) -> int:
     from bliss_core.synth import synthesize_collection
 
-    template, _, _ = _template()
+    template, _, _ = _template(_template_name(args, Path(args.workspace)))
     summary = synthesize_collection(Path(args.workspace), template, args.preset, args.seed,
                                     progress=not args.quiet)
     print(json.dumps(summary, indent=2))
@@ -258,9 +278,12 @@ def cmd_demo(args) -> int:
     cfg = _load_config(args)
     from bliss_core.synth import synthesize_collection
 
-    root = Path(args.workspace) if args.workspace else data_root() / "demo"
-    template, _, _ = _template()
-    print(f"1/2 synthetic collection ({args.preset} preset) in {root}")
+    from bliss_core.template import DEFAULT_TEMPLATE
+
+    name = _template_name(args, Path(args.workspace)) if args.workspace else (args.template or DEFAULT_TEMPLATE)
+    root = Path(args.workspace) if args.workspace else data_root() / ("demo" if name == DEFAULT_TEMPLATE else f"demo-{name}")
+    template, _, _ = _template(_template_name(args, root))
+    print(f"1/2 synthetic collection ({args.preset} preset, template {template.name}) in {root}")
     synthesize_collection(root, template, args.preset, args.seed, progress=not args.quiet)
     print(f"2/2 BLiSS bootstrap, {cfg.rounds} rounds (progress below; with PREFECT_API_URL set, also in the Prefect UI)")
     args.workspace = str(root)
@@ -418,14 +441,18 @@ def cmd_server(args) -> int:
 def cmd_benchmark(args) -> int:
     from bliss_core.errors import ConfigError
 
-    root = Path(args.workspace) if args.workspace else data_root() / f"benchmark-{args.scale}"
+    from bliss_core.template import DEFAULT_TEMPLATE
+
+    name = args.template if not args.workspace and args.template and args.template != DEFAULT_TEMPLATE else None
+    root = Path(args.workspace) if args.workspace else data_root() / "-".join(
+        ["benchmark"] + ([name] if name else []) + [args.scale])
     if args.scale == "paper" and not args.report_only and not args.yes_paper:
         raise ConfigError("the paper scale runs for many hours (1,229 scans, 7 arms); pass --yes-paper to start it")
     if not (root / "workspace.json").is_file():
         from bliss_core.synth import synthesize_collection
 
-        template, _, _ = _template()
-        print(f"synthetic collection ({args.scale} preset, seed {args.seed}) in {root}")
+        template, _, _ = _template(_template_name(args, root))
+        print(f"synthetic collection ({args.scale} preset, seed {args.seed}, template {template.name}) in {root}")
         synthesize_collection(root, template, args.scale, args.seed, progress=not args.quiet)
     config = {}
     if args.workers is not None:
@@ -464,7 +491,8 @@ def _config_flags(q) -> None:
     q.add_argument("--pca-only", action="store_true", help="no deformation model (X' = X0): --deformer none")
     q.add_argument("--dask", nargs="?", const="", metavar="ADDRESS",
                    help="run the per-scan tasks on Dask: a LocalCluster, or the scheduler at ADDRESS")
-    q.add_argument("--template", help="template .npz (default: anny-7k under the data root)")
+    q.add_argument("--template", help="a built-in template (anny-7k, anny-head) or a template .npz; default: the "
+                                      "workspace's (workspace.json), which it must match")
 
 
 def _ingest_flags(q) -> None:
@@ -488,25 +516,46 @@ def _command(sub, name: str, func, help: str, description: str | None = None, *,
     return q
 
 
+def _template_name_flag(q, help: str) -> None:
+    from bliss_core.template_profile import PROFILES
+
+    q.add_argument("--name", "--template", dest="name", choices=list(PROFILES), default=None,
+                   help=help + "; " + "; ".join(f"{p.name}: {p.description}" for p in PROFILES.values()))
+
+
 def _add_template(sub) -> None:
-    t = sub.add_parser("template", help="build or export the body template (anny-7k)",
-                       description="build or export the body template (anny-7k)")
+    t = sub.add_parser("template", help="build or export a built-in template (anny-7k: the body, the default; "
+                                        "anny-head: head and neck)",
+                       description="build or export a built-in template (anny-7k: the body, the default; anny-head: "
+                                   "head and neck)")
     tsub = t.add_subparsers(dest="template_command", required=True, metavar="ACTION")
-    b = tsub.add_parser("build", help="build the anny-7k template from Anny (cached; rebuilt only when its "
-                                      "inputs change)")
+    b = tsub.add_parser("build", help="build a template from Anny (cached in data/templates/NAME; rebuilt only "
+                                      "when its inputs change)")
+    _template_name_flag(b, "which template (default anny-7k)")
     b.add_argument("--force", action="store_true", help="rebuild even if the cached template is current")
     b.set_defaults(func=cmd_template_build)
     e = tsub.add_parser("export", help="write the template mesh (PLY, vertex order kept) and its arrays, "
                                        "including the from_anny map, for outside tools",
-                        description="Write OUT/anny-7k.ply (canonical mesh, template vertex order) and OUT/anny-7k.npz "
-                                    "(verts, faces, weights, skeleton, A-pose, joint regressor, and from_anny: the "
-                                    "sparse V x 13718 map that puts any Anny mesh into template topology).")
+                        description="Write OUT/NAME.ply (canonical mesh, template vertex order) and OUT/NAME.npz "
+                                    "(verts, faces, weights, skeleton, start pose, joint regressor, and from_anny: the "
+                                    "sparse V x A map that puts any Anny mesh of that topology (A = 13,718 body "
+                                    "vertices, 4,538 head vertices) into template topology).")
     e.add_argument("out", help="output folder")
+    _template_name_flag(e, "which template (default anny-7k)")
     e.set_defaults(func=cmd_template_export)
 
 
+def _workspace_template_flag(q) -> None:
+    from bliss_core.template_profile import PROFILES
+
+    q.add_argument("--template", choices=list(PROFILES), default=None,
+                   help="the built-in template of a new workspace (default: an existing workspace's, else anny-7k); "
+                        "an existing workspace keeps its own")
+
+
 def _add_init(sub) -> None:
-    _command(sub, "init", cmd_init, "create an empty workspace folder")
+    q = _command(sub, "init", cmd_init, "create an empty workspace folder")
+    _workspace_template_flag(q)
 
 
 def _add_synth(sub) -> None:
@@ -518,6 +567,7 @@ def _add_synth(sub) -> None:
                         "paper: 100/100/229/800 (the paper's protocol)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    _workspace_template_flag(s)
 
 
 def _add_ingest(sub) -> None:
@@ -590,7 +640,8 @@ def _add_demo(sub) -> None:
                   "collection (resumable), run BLiSS rounds with the embedded Prefect default (no server to start), "
                   "and print the rounds table and where the tables, models and reports are. Rerunning resumes where "
                   "it stopped.", workspace=False)
-    dm.add_argument("--workspace", help="where (default: DATA_ROOT/demo)")
+    dm.add_argument("--workspace", help="where (default: DATA_ROOT/demo; DATA_ROOT/demo-anny-head with --template "
+                                        "anny-head)")
     dm.add_argument("--preset", choices=["tiny", "small", "paper"], default="small")
     dm.add_argument("--seed", type=int, default=0)
     dm.add_argument("--rounds", type=int, help="total rounds (default 3)")
@@ -619,7 +670,8 @@ def _add_benchmark(sub) -> None:
                     help="run no arm and no peer scan; report on the finished arms and the peer scans so far")
     bm.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
     bm.add_argument("--task-runner", choices=["threads", "processes"], help="per-scan task runner (default threads)")
-    bm.add_argument("--template", help="template .npz (default: anny-7k under the data root)")
+    bm.add_argument("--template", help="a built-in template (anny-7k, anny-head) or a template .npz; default: the "
+                                       "workspace's (a new collection: anny-7k)")
     bm.add_argument("--yes-paper", action="store_true", help="confirm a paper-scale run (hours)")
     bm.add_argument("--quiet", action="store_true", help="no progress bar while synthesizing")
 

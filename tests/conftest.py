@@ -48,3 +48,35 @@ def tiny_workspace(tmp_path_factory, template):
     root = tmp_path_factory.mktemp("tiny") / "ws"
     summary = synthesize_collection(root, template, "tiny", seed=7, progress=False, log=lambda *_: None)
     return root, summary
+
+
+@pytest.fixture(scope="session")
+def built_head_template():
+    """(template, manifest) of the anny-head template (head and neck)."""
+    from bliss_core.template_build import ensure_template
+
+    template, manifest, _ = ensure_template(DATA_ROOT, name="anny-head", log=lambda *_: None)
+    return template, manifest
+
+
+@pytest.fixture(scope="session")
+def head_template(built_head_template):
+    return built_head_template[0]
+
+
+@pytest.fixture(scope="session")
+def anny_heads():
+    from bliss_core.anny_body import AnnyBodies
+
+    return AnnyBodies("head")
+
+
+@pytest.fixture(scope="session")
+def tiny_head_workspace(tmp_path_factory, head_template):
+    """A tiny synthetic head collection (26 head scans of ~8k points), generated once per session. Do not
+    modify it: copy it first."""
+    from bliss_core.synth import synthesize_collection
+
+    root = tmp_path_factory.mktemp("tiny-head") / "ws"
+    summary = synthesize_collection(root, head_template, "tiny", seed=7, progress=False, log=lambda *_: None)
+    return root, summary

@@ -1,0 +1,183 @@
+"""The second built-in template, `anny-head`: its build, its head scans, and a workspace bound to it."""
+
+import json
+import shutil
+
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from bliss_core import skinning, tables
+from bliss_core.errors import TemplateError, WorkspaceError
+from bliss_core.synth import HeadPoseSampling, global_transforms, sample_head_pose
+from bliss_core.template_build import (HeadTemplateBuildConfig, TemplateBuildConfig, build_digest, ensure_template,
+                                       installed_anny_version, template_path)
+from bliss_core.template_profile import HEAD, profile_of
+from bliss_core.workspace import MARKER, Workspace, workspace_template
+
+from tests.conftest import DATA_ROOT
+
+
+# ---------------------------------------------------------------- the template
+
+
+def test_head_template_is_anny_heads_surface_open_only_at_the_neck(head_template, anny_heads):
+    t = head_template
+    assert t.name == "anny-head" and t.n_verts == 4200 and t.n_joints == 64
+    mesh = trimesh.Trimesh(t.verts, t.faces, process=False)
+    assert len(trimesh.graph.connected_components(mesh.face_adjacency)) == 1  # no eyeballs, no tongue
+    assert len(np.unique(t.faces)) == t.n_verts
+    boundary = mesh.edges_sorted[trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)]
+    # the only hole is the neck's cut, at the bottom of the mesh
+    assert t.verts[np.unique(boundary), 2].max() < t.verts[:, 2].min() + 0.06
+    np.testing.assert_allclose(t.weights.sum(1), 1.0, atol=1e-12)
+    assert t.from_anny.shape == (t.n_verts, anny_heads.n_verts)
+    assert np.all(np.diff(t.from_anny.tocsr().indptr) == 1)  # each template vertex is one Anny vertex
+
+
+def test_head_canonical_frame_has_the_root_at_the_origin_facing_minus_y(head_template):
+    t = head_template
+    joints = t.joints(t.verts)
+    assert np.linalg.norm(joints[t.bone_index("root")]) < 2e-3
+    head = joints[t.bone_index("head")]
+    assert 0.05 < head[2] < 0.15 and abs(head[0]) < 2e-3  # z up, metres, on the midline
+    assert t.verts[:, 1].min() < head[1] - 0.08  # the nose is in front (-y) of the head joint
+    assert np.array_equal(t.a_pose, np.zeros(t.n_joints * 3 + 3))  # fits start from the canonical pose
+    assert all(b in t.bone_names for b in HEAD.fit_bones) and profile_of(t.name) is HEAD
+
+
+def test_head_joint_regressor_is_accurate_on_unseen_heads(head_template, built_head_template, anny_heads):
+    assert built_head_template[1]["regressor_heldout_mean_mm"] < 1.0
+    shapes = anny_heads.sample_shapes(30, seed=4321)  # not the build's seed
+    canon = anny_heads.canonical(shapes)
+    verts = np.stack([head_template.from_anny @ v for v in canon["verts"]])
+    fitted = [head_template.bone_index(b) for b in HEAD.fit_bones]
+    err = np.linalg.norm(head_template.joints(verts) - canon["joints"], axis=-1) * 1000
+    assert err.mean() < 1.0  # over the 64 joints
+    # of the fitted ones, neck03 is the hardest (5-8 mm: MakeHuman places it from geometry the mesh lacks, not
+    # linearly in the surface; the body's neck is its worst joint too)
+    assert err[:, fitted].mean() < 3.0 and err[:, fitted].mean(0).max() < 10.0
+
+
+def test_lbs_of_the_head_template_matches_anny_posing_a_head(head_template, anny_heads):
+    shapes = anny_heads.sample_shapes(3, seed=98)
+    canon = anny_heads.canonical(shapes)
+    rng = np.random.default_rng(6)
+    err = []
+    for k in range(3):
+        pose = sample_head_pose(list(head_template.bone_names), rng, HeadPoseSampling(head_sd=10.0))
+        pose[-3:] = [0.01, -0.02, 0.3]
+        transforms = global_transforms(pose, canon["joints"][k], head_template.parents)
+        truth = head_template.from_anny @ anny_heads.posed(shapes.subset([k]), canon["bone_poses"][k:k + 1],
+                                                           transforms)[0]
+        ours = skinning.pose_verts(head_template.from_anny @ canon["verts"][k], pose, head_template.weights,
+                                   head_template.joint_regressor, head_template.parents)
+        moved = np.linalg.norm(truth - (head_template.from_anny @ canon["verts"][k]), axis=1)
+        assert moved.mean() > 0.01  # the pose did move the head
+        err.append(np.linalg.norm(ours - truth, axis=1) * 1000)
+    assert np.concatenate(err).mean() < 1.0  # the same vertices, the same weights: regressed joints only
+
+
+def test_head_template_is_cached_under_its_name_with_its_own_digest(built_head_template, built_template):
+    again, manifest, built = ensure_template(DATA_ROOT, name="anny-head", log=lambda *_: None)
+    assert not built and manifest["digest"] == built_head_template[1]["digest"]
+    assert template_path(DATA_ROOT, "anny-head").is_file()
+    version = installed_anny_version()
+    head_digest = build_digest(HeadTemplateBuildConfig(), version)
+    assert head_digest == again.digest != built_template[0].digest
+    assert build_digest(TemplateBuildConfig(), version) == built_template[0].digest  # the body's is unchanged
+    assert build_digest(HeadTemplateBuildConfig(seed=1), version) != head_digest
+    with pytest.raises(TemplateError, match="unknown template 'anny-hand'.*anny-7k, anny-head"):
+        ensure_template(DATA_ROOT, name="anny-hand")
+    with pytest.raises(TemplateError, match="HeadTemplateBuildConfig"):
+        ensure_template(DATA_ROOT, TemplateBuildConfig(), name="anny-head")
+
+
+# ---------------------------------------------------------------- head scans
+
+
+def test_head_collection_is_head_scans_with_holes_under_the_chin(tiny_head_workspace, head_template):
+    root, summary = tiny_head_workspace
+    ws = Workspace.open(root)
+    assert workspace_template(ws) == "anny-head" and summary["n_scans"] == 26
+    scans = tables.read_table(ws.table_path("scans"), tables.SCANS)
+    assert (scans["status"] == "ok").all() and (scans["units"] == "m").all()
+    from bliss_core.synth import load_truth
+    from bliss_core.workspace import load_scan
+
+    chin_gap, face_gap = [], []
+    normals_of = trimesh.Trimesh(head_template.verts, head_template.faces, process=False).vertex_normals
+    for scan_id in scans["scan_id"][:6]:
+        scan = load_scan(ws, scan_id)
+        points = scan.points
+        posed = scan.into_pipeline(load_truth(ws.truth_dir / f"{scan_id}.npz")["posed_verts"])  # file -> ingested
+        assert 0.2 < np.ptp(points[:, 2]) < 0.4 and len(points) > 7_000  # head and neck, ~8k points
+        d, _ = cKDTree(points).query(posed)
+        # canonical normals are close to posed ones (small head poses): downward-facing skin under the jaw
+        # has no sensor below it; the face, seen by the ring, is covered
+        down = (normals_of[:, 2] < -0.7) & (head_template.verts[:, 2] > 0.03)
+        front = (normals_of[:, 1] < -0.7)
+        chin_gap.append((d[down] > 0.006).mean())  # points are ~3 mm apart: 6 mm is a hole
+        face_gap.append((d[front] > 0.006).mean())
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(posed.astype(np.float32)),
+                            o3d.core.Tensor(head_template.faces.astype(np.uint32)))
+        off_surface = scene.compute_distance(o3d.core.Tensor(points)).numpy()
+        assert 0.0005 < np.median(off_surface) < 0.0015  # depth noise of 1-2 mm: median |N(0, s)| = 0.67 s
+    print(f"no scan point within 6 mm: {np.mean(chin_gap):.0%} of the downward skin, {np.mean(face_gap):.0%} of the face")
+    assert np.mean(chin_gap) > 0.3 and np.mean(chin_gap) > 3 * np.mean(face_gap)
+
+
+# ---------------------------------------------------------------- the workspace's template
+
+
+def test_a_workspace_records_its_template_and_an_old_one_means_anny_7k(tmp_path):
+    head = Workspace.create(tmp_path / "head", template="anny-head")
+    assert json.loads((head.root / MARKER).read_text())["template"] == "anny-head"
+    assert workspace_template(Workspace.open(head.root)) == "anny-head"
+    old = Workspace.create(tmp_path / "old")
+    marker = json.loads((old.root / MARKER).read_text())
+    del marker["template"]  # a workspace made before there was a choice
+    (old.root / MARKER).write_text(json.dumps(marker))
+    assert workspace_template(Workspace.open(old.root)) == "anny-7k"
+    Workspace.create(old.root, template="anny-7k")  # idempotent
+    with pytest.raises(WorkspaceError, match=r"template 'anny-head'.*registers to 'anny-7k'.*workspace\.json.*bliss init"):
+        Workspace.create(old.root, template="anny-head")
+
+
+def test_a_head_scan_is_refused_by_a_body_workspace_and_taken_by_a_head_one(tiny_head_workspace, tmp_path):
+    from bliss_core.ingest import ingest_files
+
+    src = next((tiny_head_workspace[0] / "scans").glob("*.ply"))
+    body = Workspace.create(tmp_path / "body")
+    [record] = ingest_files(body, [src], move=False)
+    assert record["status"] == "quarantined" and record["reason"] == "implausible_size"
+    head = Workspace.create(tmp_path / "head", template="anny-head")
+    [record] = ingest_files(head, [src], move=False)
+    assert record["status"] == "ok", record
+
+
+def _copy(src, dst):
+    shutil.copytree(src, dst)
+    return Workspace.open(dst)
+
+
+def test_a_round_refuses_a_registration_made_with_another_template(tiny_head_workspace, tmp_path, template):
+    from bliss_core.config import BlissConfig
+    from bliss_core.round_steps import start_round
+
+    ws = _copy(tiny_head_workspace[0], tmp_path / "ws")
+    path = ws.table_path("registrations")
+    regs = tables.read_table(path, tables.REGISTRATIONS)
+    body_row = regs.iloc[0].to_dict()
+    body_row["verts"] = tables.verts_to_list(template.verts)  # an anny-7k registration of a head scan
+    tables.upsert_rows(path, tables.REGISTRATIONS, [body_row])
+    head_file = str(template_path(DATA_ROOT, "anny-head"))
+    with pytest.raises(WorkspaceError, match=rf"tables/registrations\.parquet \(scan\(s\) {body_row['scan_id']}\) have "
+                                             r"6890 vertices.*'anny-head' has 4200.*remove those rows"):
+        start_round(ws, 1, BlissConfig(), head_file)
+    with pytest.raises(WorkspaceError, match=r"template file .*anny-7k.*is for template 'anny-7k'.*registers to "
+                                             r"'anny-head'.*leave --template out"):
+        start_round(ws, 1, BlissConfig(), str(template_path(DATA_ROOT)))

@@ -181,3 +181,52 @@ def test_a_round_refuses_a_registration_made_with_another_template(tiny_head_wor
     with pytest.raises(WorkspaceError, match=r"template file .*anny-7k.*is for template 'anny-7k'.*registers to "
                                              r"'anny-head'.*leave --template out"):
         start_round(ws, 1, BlissConfig(), str(template_path(DATA_ROOT)))
+
+
+# ---------------------------------------------------------------- a round on heads
+
+HEAD_TEST_CONFIG = dict(k=8, max_workers=1,
+                        njf=dict(width=32, depth=2, code_width=32, n_scan_points=256, n_shape_points=256, epochs=5))
+"""Small enough for the tiny head preset (12 registered_pca scans) on two cores."""
+
+
+def test_a_tiny_head_round_registers_head_scans_in_head_topology(tiny_head_workspace, head_template, tmp_path):
+    from bliss_core.metrics import v2v_centred_cm
+    from bliss_core.round import run_round
+    from bliss_core.round_store import RoundPaths, read_json
+    from bliss_core.scan_io import write_point_cloud_ply
+    from bliss_core.scan_steps import register_file
+    from bliss_core.synth import load_truth
+
+    ws = _copy(tiny_head_workspace[0], tmp_path / "ws")
+    row = run_round(ws.root, 1, HEAD_TEST_CONFIG)
+    assert (row["n_pca"], row["n_pending"]) == (12, 6) and 0 < row["n_accepted"] <= 6
+    assert read_json(RoundPaths.of(ws, 1).info)["template"]["name"] == "anny-head"
+    candidates = tables.read_table(ws.table_path("candidates"), tables.CANDIDATES)
+    assert len(candidates) == 6 and all(len(v) == 3 * head_template.n_verts for v in candidates["verts"])
+    evaluations = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)
+    assert len(evaluations) == 4 and (evaluations["chamfer_mm"] < 10).all()
+    # g fits the heads: its X0 is nearer the truth than the space's mean head (k = 8 from 12 heads leaves
+    # most of the face to the deformer: 6.3 mm against 6.9 mm)
+    from bliss_core.shape_space import load_shape_space
+
+    space_mean = load_shape_space(RoundPaths.of(ws, 1).pca).mean
+    mean_error = np.mean([v2v_centred_cm(space_mean, load_truth(ws.truth_dir / f"{s}.npz")["canonical_verts"])
+                          for s in evaluations["scan_id"]])
+    assert evaluations["v2v_centred_pca_cm"].mean() < 0.95 * mean_error
+    assert evaluations["posed_v2v_cm"].mean() < 1.5  # the posed registration overlays the head, in cm
+
+    # register a head scan file with the round; a body-sized file is refused for this workspace's template
+    scan_file = next(ws.scans_dir.glob("*.ply"))
+    out = tmp_path / "out"
+    ok = register_file(ws, 1, str(scan_file), str(out), "head")
+    assert ok["status"] == "ok", ok
+    canonical = trimesh.load(out / "head.canonical.ply", process=False)
+    assert len(canonical.vertices) == head_template.n_verts
+    from bliss_core.workspace import load_scan
+
+    points = load_scan(ws, scan_file.stem).points
+    body_sized = write_point_cloud_ply(tmp_path / "body.ply", points * 6.0)  # 1.6 m tall
+    refused = register_file(ws, 1, str(body_sized), str(out), "body")
+    assert refused["status"] == "failed" and refused["reason"] == "implausible_size"
+    assert "0.12-0.6" in refused["message"] and "body.ply" in refused["message"]

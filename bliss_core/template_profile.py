@@ -40,6 +40,9 @@ class TemplateProfile:
     scan_height_range_m: tuple[float, float]
     #: Check that a scan is one person standing upright (`plausibility.check_standing_body`).
     check_standing: bool
+    #: Detect a scan's up axis (y or z, the larger extent: a body is taller than it is deep) when it is not
+    #: given; False: z unless given (a head can be deeper, nose to back, than it is tall).
+    detect_up_axis: bool
     #: One line for `--help` and reports.
     description: str
 
@@ -50,7 +53,7 @@ BODY = TemplateProfile(
                "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R", "wrist.L", "wrist.R",
                "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R"),
     trunk_prefixes=("spine", "neck", "head", "clavicle"), arm_bones=("upperarm01.L", "upperarm01.R"),
-    widest_axis="x", scan_height_range_m=(0.5, 2.5), check_standing=True,
+    widest_axis="x", scan_height_range_m=(0.5, 2.5), check_standing=True, detect_up_axis=True,
     description="Anny's body decimated to 6,890 vertices, canonical T-pose (the default)")
 
 HEAD = TemplateProfile(
@@ -59,7 +62,7 @@ HEAD = TemplateProfile(
     # tongue move with the head or the jaw
     fit_bones=("root", "neck01", "neck02", "neck03", "head", "jaw"),
     trunk_prefixes=("root", "neck", "head", "jaw"), arm_bones=None,
-    widest_axis="y", scan_height_range_m=(0.12, 0.6), check_standing=False,
+    widest_axis="y", scan_height_range_m=(0.12, 0.6), check_standing=False, detect_up_axis=False,
     description="Anny's head and neck (4,200 vertices, no eyeballs or tongue), canonical neutral pose")
 
 PROFILES = {p.name: p for p in (BODY, HEAD)}

@@ -155,12 +155,15 @@ def workspace_template(ws: Workspace) -> str:
 def read_workspace_scan(ws: Workspace, path, units: str | None = None, up_axis: str | None = None, *,
                         min_points: int, check_subject: bool = True) -> Scan:
     """`read_scan` of a file for this workspace: the height must be plausible for its template's subject (a
-    body or a head, `template_profile`); with `check_subject`, a body must also be one person standing upright
+    body or a head, `template_profile`), whose profile also says whether an up axis not given is detected (a
+    body) or z (a head); with `check_subject`, a body must also be one person standing upright
     (`plausibility.check_standing_body`)."""
     from .plausibility import check_standing_body
     from .template_profile import profile_of
 
     profile = profile_of(workspace_template(ws))
+    if up_axis is None and not profile.detect_up_axis:
+        up_axis = "z"
     scan = read_scan(path, units, up_axis, min_points=min_points, height_range_m=profile.scan_height_range_m)
     if check_subject and profile.check_standing:
         check_standing_body(scan.points, path)

@@ -104,6 +104,7 @@ def test_head_collection_is_head_scans_with_holes_under_the_chin(tiny_head_works
     assert workspace_template(ws) == "anny-head" and summary["n_scans"] == 26
     scans = tables.read_table(ws.table_path("scans"), tables.SCANS)
     assert (scans["status"] == "ok").all() and (scans["units"] == "m").all()
+    assert (scans["up_axis"] == "z").all()  # never taken for y-up: a head can be deeper than it is tall
     from bliss_core.synth import load_truth
     from bliss_core.workspace import load_scan
 

@@ -1,9 +1,11 @@
 """Pure numerics of the BLiSS pipeline (no Prefect here).
 
 Modules, one concept each:
-- body model: `template` (the template, skeleton, skinning, joint regressor), `template_build` (anny-7k from
-  Anny), `anny_body` (the only module that imports anny), `skinning` (forward kinematics, LBS, inverse LBS);
-- data: `scanner` (the virtual 4-tower body scanner; `scanner_config` its settings), `synth` (synthetic
+- body model: `template` (the template, skeleton, skinning, joint regressor), `template_build` (anny-7k and
+  anny-head from Anny), `template_profile` (what differs per built-in template beyond its arrays: the subject,
+  g's bones, the scan checks), `anny_body` (the only module that imports anny), `skinning` (forward kinematics,
+  LBS, inverse LBS);
+- data: `scanner` (the virtual 4-tower body scanner and the head scanner; `scanner_config` their settings), `synth` (synthetic
   collections), `scan_io` (reading and validating scans), `subsample` (the bounded point subset registration uses),
   `plausibility` (one standing person?), `workspace` (the folder contract, the inbox, the stored scans), `ingest`
   (scan files validated into a workspace, scan ids), `locks` (one process per kind of work on a workspace),

@@ -160,8 +160,9 @@ def _prefect_env() -> None:
     _setup_caches()
 
 
-def _load_config(args):
-    """BlissConfig from --config (JSON or YAML) and the flags that override it; ConfigError when invalid."""
+def _load_config(args, template: str | None = None):
+    """BlissConfig from --config (JSON or YAML) and the flags that override it, on top of the defaults of the
+    template `template` (a name: the workspace's, `template_profile`); ConfigError when invalid."""
     from bliss_core.errors import ConfigError
     from bliss_core.config import BlissConfig
 
@@ -194,11 +195,18 @@ def _load_config(args):
     if args.dask is not None:
         data["task_runner"] = "dask"
         data["dask_address"] = args.dask or None
-    return BlissConfig.from_dict(data)
+    return BlissConfig.coerce(data, template=template)
+
+
+def _workspace_config(args):
+    """`_load_config` for the workspace `args.workspace` (its template's defaults under the settings)."""
+    from bliss_core.workspace import Workspace, workspace_template
+
+    return _load_config(args, workspace_template(Workspace.open(args.workspace)))
 
 
 def cmd_bootstrap(args) -> int:
-    return cmd_bootstrap_config(args, _load_config(args))  # invalid settings stop here, before Prefect starts
+    return cmd_bootstrap_config(args, _workspace_config(args))  # invalid settings stop here, before Prefect starts
 
 
 def cmd_bootstrap_config(args, cfg) -> int:
@@ -275,14 +283,14 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    cfg = _load_config(args)
     from bliss_core.synth import synthesize_collection
-
     from bliss_core.template import DEFAULT_TEMPLATE
 
     name = _template_name(args, Path(args.workspace)) if args.workspace else (args.template or DEFAULT_TEMPLATE)
     root = Path(args.workspace) if args.workspace else data_root() / ("demo" if name == DEFAULT_TEMPLATE else f"demo-{name}")
-    template, _, _ = _template(_template_name(args, root))
+    name = _template_name(args, root)
+    cfg = _load_config(args, name)
+    template, _, _ = _template(name)
     print(f"1/2 synthetic collection ({args.preset} preset, template {template.name}) in {root}")
     synthesize_collection(root, template, args.preset, args.seed, progress=not args.quiet)
     print(f"2/2 BLiSS bootstrap, {cfg.rounds} rounds (progress below; with PREFECT_API_URL set, also in the Prefect UI)")
@@ -322,7 +330,7 @@ def cmd_status(args) -> int:
 
 def cmd_inbox(args) -> int:
     """The ingest flow once on the workspace's inbox (a triggered round runs inline)."""
-    cfg = _load_config(args)
+    cfg = _workspace_config(args)
     from bliss_core.workspace import Workspace
 
     ws = Workspace.open(args.workspace)
@@ -340,7 +348,7 @@ def cmd_inbox(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    cfg = _load_config(args)
+    cfg = _workspace_config(args)
     from bliss_core.workspace import Workspace
 
     ws = Workspace.open(args.workspace)

@@ -167,12 +167,14 @@ class BlissConfig:
         return cls.from_dict(data)
 
     @classmethod
-    def coerce(cls, config) -> "BlissConfig":
-        """None (defaults), a dict, a JSON string or a BlissConfig -> BlissConfig."""
+    def coerce(cls, config, template: str | None = None) -> "BlissConfig":
+        """None (defaults), a dict, a JSON string or a BlissConfig -> BlissConfig. With `template` (a template
+        name), None, a dict or a string start from that template's defaults (`TemplateProfile.config_defaults`:
+        none for anny-7k) and override them; a BlissConfig is taken as it is."""
         if isinstance(config, cls):
             return config
         if config is None:
-            return cls()
+            config = {}
         if isinstance(config, str):
             try:
                 config = json.loads(config)
@@ -180,6 +182,10 @@ class BlissConfig:
                 raise ConfigError(f"configuration is not valid JSON: {exc}") from None
         if not isinstance(config, Mapping):
             raise ConfigError(f"configuration must be a mapping of settings, got {type(config).__name__}")
+        if template is not None:
+            from bliss_core.template_profile import profile_of
+
+            config = _merged(profile_of(template).config_defaults, config)
         return cls.from_dict(config)
 
     def replace(self, **changes) -> "BlissConfig":
@@ -204,6 +210,14 @@ class BlissConfig:
         if data["deformer"] in ("none", "njf"):
             del data["deformer"]
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _merged(base: Mapping, over: Mapping) -> dict:
+    """`over` on top of `base`, nested mappings merged key by key (neither is modified)."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(out[key], value) if isinstance(value, Mapping) and isinstance(out.get(key), Mapping) else value
+    return out
 
 
 def _upgrade(data: dict) -> dict:

@@ -43,8 +43,8 @@ def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, te
     after the other); template: path of the template .npz (default: the workspace's template under the data root).
     """
     t_start = time.perf_counter()
-    cfg = BlissConfig.coerce(config)
     ws = Workspace.open(workspace)
+    cfg = BlissConfig.coerce(config, template=workspace_template(ws))  # the template's defaults under it
     log = log or _LOG
     set_compute_threads(cfg.torch_threads)
     per_scan = dict(models=models or ModelCache(), log=log)

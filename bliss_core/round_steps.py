@@ -304,10 +304,11 @@ def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], thresho
                 **figures, n_eval=int(len(evals)), seconds={k: float(v) for k, v in timings.items()})
     snapshot_round(ws, number)  # registrations and scans beside the round's models: `bliss check --repair`
     write_json(paths.info, info)
+    cfg = round_config(ws, number)
     log.info(f"round {number} complete: {len(accepted)} of {len(decisions)} scans accepted into the shape space "
              f"(threshold {th:.2f} mm)"
              + (f"; held-out v2v (centred) {figures['v2v_centred_pca_cm']:.2f} cm with PCA only, "
-                f"{figures['v2v_centred_cm']:.2f} cm registered (PCA + {round_config(ws, number).deformer} + "
-                f"final fit), posed {figures['posed_v2v_cm']:.2f} cm"
+                f"{figures['v2v_centred_cm']:.2f} cm registered (PCA + {cfg.deformer}"
+                f"{' + final fit' if cfg.final_fit.enabled else ''}), posed {figures['posed_v2v_cm']:.2f} cm"
                 if figures["v2v_centred_cm"] is not None else ""))
     return row

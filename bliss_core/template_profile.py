@@ -9,7 +9,7 @@ FIT bones (`FitModel` says so otherwise).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from bliss_core.errors import TemplateError
 
@@ -45,6 +45,9 @@ class TemplateProfile:
     detect_up_axis: bool
     #: One line for `--help` and reports.
     description: str
+    #: BlissConfig settings (a partial nested dict) that a workspace of this template starts from; the user's
+    #: settings override them (`BlissConfig.coerce(config, template=...)`).
+    config_defaults: dict = field(default_factory=dict)
 
 
 BODY = TemplateProfile(
@@ -63,7 +66,10 @@ HEAD = TemplateProfile(
     fit_bones=("root", "neck01", "neck02", "neck03", "head", "jaw"),
     trunk_prefixes=("root", "neck", "head", "jaw"), arm_bones=None,
     widest_axis="y", scan_height_range_m=(0.12, 0.6), check_standing=False, detect_up_axis=False,
-    description="Anny's head and neck (4,200 vertices, no eyeballs or tongue), canonical neutral pose")
+    description="Anny's head and neck (4,200 vertices, no eyeballs or tongue), canonical neutral pose",
+    # the final fit's offsets slide along a head (its Chamfer drops below the truth's while v2v grows): on the
+    # small head demo it took the centred v2v of f's X' from 3.7 to 5.4 mm (docs/BENCHMARKS.md, *Heads*)
+    config_defaults={"final_fit": {"enabled": False}})
 
 PROFILES = {p.name: p for p in (BODY, HEAD)}
 

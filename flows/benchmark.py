@@ -156,7 +156,7 @@ def prepare_arm(workspace: str, arm_dir: str, arm_name: str, setup: str, fractio
     scans = tables.read_table(src.table_path("scans"), tables.SCANS)
     regs = tables.read_table(src.table_path("registrations"), tables.REGISTRATIONS)
     regs = regs[regs["source"] == "manual"]  # the arm starts from the manual registrations only
-    cfg = BlissConfig.coerce(config)
+    cfg = BlissConfig.coerce(config, template=workspace_template(src))  # the template's defaults under it
     if setup == "full":
         from bliss_core.synth import load_truth
 

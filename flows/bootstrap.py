@@ -18,7 +18,7 @@ from bliss_core import tables
 from bliss_core.config import BlissConfig
 from bliss_core.locks import round_lock
 from bliss_core.plan import plan_round
-from bliss_core.workspace import Workspace
+from bliss_core.workspace import Workspace, workspace_template
 from flows._runtime import (artifact_key, completed_rounds, local_cluster_kwargs, make_task_runner, plain,
                             prepare_flow_process, resolve_template)
 from flows.round import round_flow
@@ -29,7 +29,7 @@ def bootstrap(workspace: str, rounds: int | None = None, config: dict | None = N
               template: str | None = None) -> dict:
     """Run BLiSS rounds on a workspace until it has `rounds` rounds (default: config's `rounds`), nothing is
     pending, or a round accepts nothing. Returns {"rounds": [rows of the rounds run], "stopped": why}."""
-    cfg = BlissConfig.coerce(config)
+    cfg = BlissConfig.coerce(config, template=workspace_template(Workspace.open(workspace)))  # its defaults under
     if rounds is not None:
         cfg = cfg.replace(rounds=rounds)  # validated again
     log = get_run_logger()

@@ -30,7 +30,7 @@ from bliss_core.errors import BlissError
 from bliss_core.report import write_round_report
 from bliss_core.round_clock import RoundClock
 from bliss_core.round_store import RoundPaths
-from bliss_core.workspace import Workspace
+from bliss_core.workspace import Workspace, workspace_template
 from flows._runtime import Progress, artifact_key, cpu_count, plain, png_data_url, resolve_template
 from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
                    register_scan, retrain_deformer, score_scan, start_round)
@@ -48,7 +48,8 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     template .npz (default: the workspace's template, workspace.json, under the data root).
     """
     t_start = time.perf_counter()
-    cfg = BlissConfig.coerce(config)  # bad settings fail here, before any work
+    # bad settings fail here, before any work; the workspace template's defaults under them
+    cfg = BlissConfig.coerce(config, template=workspace_template(Workspace.open(workspace)))
     log = get_run_logger()
     ws = Workspace.open(workspace)
     workspace = str(ws.root)

@@ -184,6 +184,17 @@ def test_a_round_refuses_a_registration_made_with_another_template(tiny_head_wor
         start_round(ws, 1, BlissConfig(), str(template_path(DATA_ROOT)))
 
 
+def test_a_head_workspace_starts_from_its_templates_settings_and_the_users_override_them():
+    from bliss_core.config import BlissConfig
+
+    assert BlissConfig.coerce(None, template="anny-7k") == BlissConfig()  # the body's are the defaults
+    head = BlissConfig.coerce({"k": 9, "final_fit": {"radius": 0.01}}, template="anny-head")
+    assert (head.k, head.final_fit.enabled, head.final_fit.radius) == (9, False, 0.01)
+    assert BlissConfig.coerce({"final_fit": {"enabled": True}}, template="anny-head").final_fit.enabled
+    given = BlissConfig()
+    assert BlissConfig.coerce(given, template="anny-head") is given  # a whole config is taken as it is
+
+
 # ---------------------------------------------------------------- a round on heads
 
 HEAD_TEST_CONFIG = dict(k=8, max_workers=1,
@@ -202,7 +213,9 @@ def test_a_tiny_head_round_registers_head_scans_in_head_topology(tiny_head_works
     ws = _copy(tiny_head_workspace[0], tmp_path / "ws")
     row = run_round(ws.root, 1, HEAD_TEST_CONFIG)
     assert (row["n_pca"], row["n_pending"]) == (12, 6) and 0 < row["n_accepted"] <= 6
-    assert read_json(RoundPaths.of(ws, 1).info)["template"]["name"] == "anny-head"
+    info = read_json(RoundPaths.of(ws, 1).info)
+    assert info["template"]["name"] == "anny-head"
+    assert info["config"]["final_fit"]["enabled"] is False  # the head's default, under the test's settings
     candidates = tables.read_table(ws.table_path("candidates"), tables.CANDIDATES)
     assert len(candidates) == 6 and all(len(v) == 3 * head_template.n_verts for v in candidates["verts"])
     evaluations = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)

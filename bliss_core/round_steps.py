@@ -24,7 +24,7 @@ from bliss_core.plan import RoundPlan, plan_round
 from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
                                     sha256_arrays, utc_now, write_json)
 from bliss_core.selection import usable_pairs
-from bliss_core.workspace import check_template_name, workspace_template
+from bliss_core.workspace import check_workspace_template, workspace_template
 from bliss_core.workspace_repair import snapshot_round
 
 __all__ = ["check_plan", "check_registrations", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
@@ -56,7 +56,7 @@ def start_round(ws, number: int, cfg: BlissConfig, template_path: str, *, log=No
     plan = plan_round(scans, regs, number, truth_ids=truth)
     check_plan(plan, cfg, number)
     template = load_template(Path(template_path))
-    check_template_name(ws, template.name, what=f"template file {template_path}",
+    check_workspace_template(ws, template.name, what=f"template file {template_path}",
                         todo=f"leave --template out (the workspace's own template is used), or pass a template file "
                              f"of {workspace_template(ws)!r}")
     check_registrations(ws, regs, template)

@@ -1,9 +1,10 @@
 """The body template: canonical mesh, skeleton, skinning weights, joint regressor, and its map from Anny.
 
 A built template is one `.npz` file plus a `manifest.json` beside it; loading reads only numpy/scipy (no
-anny, no torch) so that a registration process starts fast. `template_build` makes the default `anny-7k`.
+anny, no torch) so that a registration process starts fast. `template_build` makes the built-in ones: the
+default `anny-7k` (the body) and `anny-head` (head and neck; `template_profile` says what else differs).
 
-Shapes: V vertices, F faces, J joints, A = 13,718 Anny vertices.
+Shapes: V vertices, F faces, J joints, A = Anny's vertices (13,718 for the body, 4,538 for the head topology).
 """
 
 from __future__ import annotations
@@ -25,11 +26,12 @@ DEFAULT_TEMPLATE = "anny-7k"
 class Template:
     """A template mesh with skeleton and skinning. Read-only after loading.
 
-    verts: (V, 3) canonical T-pose (arms horizontal, elbows straight, root joint at the origin, z up, metres,
-        facing -y). faces: (F, 3). weights: (V, J) skinning weights, rows summing to 1.
+    verts: (V, 3) canonical pose (the body: a T-pose, arms horizontal, elbows straight; a head: neck straight),
+        root joint at the origin, z up, metres, facing -y. faces: (F, 3). weights: (V, J) skinning weights, rows summing to 1.
     joint_regressor: (J, V) sparse, rows summing to 1 (joints = joint_regressor @ verts, in the canonical pose).
     bone_names: J names; parents: (J,) with parents[0] = -1 and parents[c] < c.
-    a_pose: (J*3 + 3,) pose vector of an A-pose (arms 45 degrees down, legs 6 degrees out) for initialization.
+    a_pose: (J*3 + 3,) pose vector fits start from: the body's A-pose (arms 45 degrees down, legs 6 degrees
+        out); zeros (the canonical pose) for a head.
     from_anny: (V, A) sparse barycentric map: template verts = from_anny @ Anny verts, in any shape and pose.
     """
 

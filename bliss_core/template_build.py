@@ -81,7 +81,7 @@ def build_digest(config: TemplateBuildConfig | HeadTemplateBuildConfig, anny_ver
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def check_template_name(name: str) -> str:
+def check_builtin_name(name: str) -> str:
     """`name` if it is a built-in template, else TemplateError saying which exist."""
     if name not in template_names():
         raise TemplateError(f"unknown template {name!r}; the built-in ones are {', '.join(template_names())} "
@@ -102,7 +102,7 @@ def ensure_template(data_root: Path, config: TemplateBuildConfig | HeadTemplateB
 
     Returns (template, manifest, built_now).
     """
-    check_template_name(name)
+    check_builtin_name(name)
     build = build_anny_head if name == HEAD.name else build_anny_7k
     config_type = HeadTemplateBuildConfig if name == HEAD.name else TemplateBuildConfig
     config = config_type() if config is None else config
@@ -327,7 +327,7 @@ def resolve_template_file(template: str | None, data_root: Path, name: str = DEF
             raise WorkspaceError(f"template file {path} does not exist; build it with `bliss template build` "
                                  "or pass the path of a template .npz")
         return str(path.resolve())
-    path = template_path(data_root, check_template_name(name))
+    path = template_path(data_root, check_builtin_name(name))
     if not path.is_file():
         from bliss_core.anny_body import default_cache_dirs
 

@@ -101,7 +101,7 @@ class Workspace:
         if marker.exists():
             _check_marker(marker)
             if template is not None:
-                check_template_name(ws, template, what=f"template {template!r}")
+                check_workspace_template(ws, template, what=f"template {template!r}")
         else:
             info = {"format": "bliss-workspace", "version": FORMAT_VERSION,
                     "created_at": datetime.now(timezone.utc).isoformat(), "template": template or DEFAULT_TEMPLATE}
@@ -170,7 +170,7 @@ def read_workspace_scan(ws: Workspace, path, units: str | None = None, up_axis: 
     return scan
 
 
-def check_template_name(ws: Workspace, name: str, *, what: str, todo: str | None = None) -> None:
+def check_workspace_template(ws: Workspace, name: str, *, what: str, todo: str | None = None) -> None:
     """Raise WorkspaceError unless `name` is the workspace's template. what: the thing that carries `name`
     (a template file, a registration); todo: what to do instead (default: use the workspace's template or
     another workspace)."""

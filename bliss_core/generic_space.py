@@ -155,9 +155,10 @@ def generic_spaces(template: Template, spec: GenericSpaceSpec, ks: Sequence[int]
         if bodies is None:
             from bliss_core.anny_body import AnnyBodies, default_cache_dirs
             from bliss_core.config import data_root
+            from bliss_core.template_profile import profile_of
 
             default_cache_dirs(data_root() / "cache")  # unless the caller chose anny's and warp's caches
-            bodies = AnnyBodies()
+            bodies = AnnyBodies(profile_of(template.name).subject)  # the template's Anny model: a body or a head
         t0 = time.perf_counter()
         verts = sample_generic_bodies(bodies, template, spec)
         log(f"{spec.label}: sampled in {time.perf_counter() - t0:.0f} s")

@@ -24,9 +24,10 @@ from bliss_core.plan import RoundPlan, plan_round
 from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
                                     sha256_arrays, utc_now, write_json)
 from bliss_core.selection import usable_pairs
+from bliss_core.workspace import check_workspace_template, workspace_template
 from bliss_core.workspace_repair import snapshot_round
 
-__all__ = ["check_plan", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
+__all__ = ["check_plan", "check_registrations", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
            "start_round"]
 
 _LOG = logging.getLogger("bliss")
@@ -55,8 +56,16 @@ def start_round(ws, number: int, cfg: BlissConfig, template_path: str, *, log=No
     plan = plan_round(scans, regs, number, truth_ids=truth)
     check_plan(plan, cfg, number)
     template = load_template(Path(template_path))
+    check_workspace_template(ws, template.name, what=f"template file {template_path}",
+                        todo=f"leave --template out (the workspace's own template is used), or pass a template file "
+                             f"of {workspace_template(ws)!r}")
+    check_registrations(ws, regs, template)
     paths = RoundPaths.of(ws, number)
     old = read_json(paths.info)
+    if old and old.get("template", {}).get("name", template.name) != template.name:
+        raise WorkspaceError(f"round {number} of {ws.root} was started with template {old['template']['name']!r} "
+                             f"({paths.info}), now {template.name!r}; a round keeps its template: finish it with "
+                             f"{old['template']['name']!r} or use another workspace")
     if old and old.get("status") == "complete" and old.get("config_digest") != cfg.digest():
         raise ConfigError(f"round {number} of {ws.root} is complete with other settings (config digest "
                           f"{old.get('config_digest')}, now {cfg.digest()}); a completed round is never redone "
@@ -75,6 +84,20 @@ def start_round(ws, number: int, cfg: BlissConfig, template_path: str, *, log=No
         f"{len(plan.eval)} held-out scans with ground truth" + (" (resuming)" if old else ""))
     return dict(round=number, **plan.to_dict(), config_digest=cfg.digest(), resumed=old is not None,
                 complete=info["status"] == "complete")
+
+
+def check_registrations(ws, regs: pd.DataFrame, template) -> None:
+    """Raise WorkspaceError when a registration in the `registrations` table is not in `template`'s topology
+    (registered with another template: its vertex count differs)."""
+    n_values = regs["verts"].map(len) if len(regs) else pd.Series([], dtype=int)
+    wrong = regs[n_values != 3 * template.n_verts]
+    if len(wrong):
+        sizes = " or ".join(str(n) for n in sorted({len(v) // 3 for v in wrong["verts"]}))
+        raise WorkspaceError(
+            f"{len(wrong)} registration(s) in {ws.table_path('registrations')} (scan(s) "
+            f"{', '.join(wrong['scan_id'].head(5))}{'...' if len(wrong) > 5 else ''}) have {sizes} vertices, but the "
+            f"workspace's template {template.name!r} has {template.n_verts}: they were registered with another "
+            f"template; remove those rows (or register those scans again with {template.name!r}) and run again")
 
 
 def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
@@ -294,10 +317,11 @@ def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], thresho
                 **figures, n_eval=int(len(evals)), seconds={k: float(v) for k, v in timings.items()})
     snapshot_round(ws, number)  # registrations and scans beside the round's models: `bliss check --repair`
     write_json(paths.info, info)
+    cfg = round_config(ws, number)
     log.info(f"round {number} complete: {len(accepted)} of {len(decisions)} scans accepted into the shape space "
              f"(threshold {th:.2f} mm)"
              + (f"; held-out v2v (centred) {figures['v2v_centred_pca_cm']:.2f} cm with PCA only, "
-                f"{figures['v2v_centred_cm']:.2f} cm registered (PCA + {round_config(ws, number).deformer} + "
-                f"final fit), posed {figures['posed_v2v_cm']:.2f} cm"
+                f"{figures['v2v_centred_cm']:.2f} cm registered (PCA + {cfg.deformer}"
+                f"{' + final fit' if cfg.final_fit.enabled else ''}), posed {figures['posed_v2v_cm']:.2f} cm"
                 if figures["v2v_centred_cm"] is not None else ""))
     return row

@@ -229,8 +229,7 @@ def build_anny_7k(config: TemplateBuildConfig, digest: str, log=print) -> tuple[
     regressor = fit_joint_regressor(all_verts[:n_fit], all_joints[:n_fit], verts, config.regressor_neighbours,
                                     config.regressor_ridge)
     timings["fit_regressor_s"] = time.perf_counter() - t
-    err = np.linalg.norm(np.stack([regressor @ v for v in all_verts[n_fit:]]) - all_joints[n_fit:], axis=-1)
-    log(f"joint regressor: held-out mean error {err.mean() * 1000:.3f} mm, worst {err.max() * 1000:.2f} mm")
+    regressor_figures = _regressor_heldout(regressor, all_verts[n_fit:], all_joints[n_fit:], log)
 
     template = Template(
         name=DEFAULT_TEMPLATE, verts=verts, faces=low_faces, weights=weights, joint_regressor=regressor,
@@ -240,9 +239,7 @@ def build_anny_7k(config: TemplateBuildConfig, digest: str, log=print) -> tuple[
     manifest = dict(
         name=DEFAULT_TEMPLATE, digest=digest, anny_version=bodies.version, config=asdict(config),
         n_verts=len(verts), n_faces=len(low_faces), n_joints=len(bodies.bone_labels),
-        regressor_heldout_mean_mm=float(err.mean() * 1000), regressor_heldout_p99_mm=float(np.percentile(err, 99) * 1000),
-        regressor_heldout_max_mm=float(err.max() * 1000),
-        regressor_noise_gain_max=float(np.sqrt(np.asarray(regressor.multiply(regressor).sum(1))).max()),
+        **regressor_figures,
         decimation_offset_mm=_offset_mm(low_verts, verts), timings=timings,
         built_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     return template, manifest
@@ -284,8 +281,7 @@ def build_anny_head(config: HeadTemplateBuildConfig, digest: str, log=print) -> 
     regressor = fit_joint_regressor(all_verts[:n_fit], all_joints[:n_fit], verts,
                                     min(config.regressor_neighbours, len(verts)), config.regressor_ridge)
     timings["fit_regressor_s"] = time.perf_counter() - t
-    err = np.linalg.norm(np.stack([regressor @ v for v in all_verts[n_fit:]]) - all_joints[n_fit:], axis=-1)
-    log(f"joint regressor: held-out mean error {err.mean() * 1000:.3f} mm, worst {err.max() * 1000:.2f} mm")
+    regressor_figures = _regressor_heldout(regressor, all_verts[n_fit:], all_joints[n_fit:], log)
 
     n_joints = len(heads.bone_labels)
     template = Template(
@@ -296,11 +292,20 @@ def build_anny_head(config: HeadTemplateBuildConfig, digest: str, log=print) -> 
     manifest = dict(
         name=HEAD.name, digest=digest, anny_version=heads.version, config=asdict(config),
         n_verts=len(verts), n_faces=len(faces), n_joints=n_joints, n_anny_verts=heads.n_verts,
-        regressor_heldout_mean_mm=float(err.mean() * 1000), regressor_heldout_p99_mm=float(np.percentile(err, 99) * 1000),
-        regressor_heldout_max_mm=float(err.max() * 1000),
-        regressor_noise_gain_max=float(np.sqrt(np.asarray(regressor.multiply(regressor).sum(1))).max()),
+        **regressor_figures,
         timings=timings, built_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     return template, manifest
+
+
+def _regressor_heldout(regressor, verts: np.ndarray, joints: np.ndarray, log) -> dict:
+    """The manifest's figures of a joint regressor on held-out bodies (verts (N, V, 3), joints (N, J, 3)):
+    error mean / p99 / max in mm and the largest noise gain of a row; the mean and worst go to `log`."""
+    err = np.linalg.norm(np.stack([regressor @ v for v in verts]) - joints, axis=-1)
+    log(f"joint regressor: held-out mean error {err.mean() * 1000:.3f} mm, worst {err.max() * 1000:.2f} mm")
+    return dict(regressor_heldout_mean_mm=float(err.mean() * 1000),
+                regressor_heldout_p99_mm=float(np.percentile(err, 99) * 1000),
+                regressor_heldout_max_mm=float(err.max() * 1000),
+                regressor_noise_gain_max=float(np.sqrt(np.asarray(regressor.multiply(regressor).sum(1))).max()))
 
 
 def _offset_mm(decimated: np.ndarray, mapped: np.ndarray) -> dict:

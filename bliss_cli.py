@@ -184,8 +184,8 @@ def _load_config(args, template: str | None = None):
             raise ConfigError(f"config file {path} is not valid {'YAML' if path.suffix.lower() in ('.yaml', '.yml') else 'JSON'}: {exc}") from None
         if not isinstance(data, dict):
             raise ConfigError(f"config file {path} must hold a mapping of settings")
-    flags = dict(k=args.k, k_max=args.k_max, max_workers=args.workers, threshold_ceiling_mm=args.ceiling_mm,
-                 rounds=args.rounds)
+    flags = dict(k=args.k, k_max=args.k_max, bliss_weight=args.bliss_weight, max_workers=args.workers,
+                 threshold_ceiling_mm=args.ceiling_mm, rounds=args.rounds)
     data.update({k: v for k, v in flags.items() if v is not None})
     if getattr(args, "deformer", None):
         data["deformer"] = args.deformer
@@ -228,7 +228,12 @@ def cmd_bootstrap_config(args, cfg) -> int:
 
 
 def _print_rounds(ws) -> None:
+    import pandas as pd
+
     from bliss_core import tables
+    from bliss_core.report import in_unit, unit_headers
+    from bliss_core.template_profile import profile_of
+    from bliss_core.workspace import workspace_template
 
     rows = tables.read_table(ws.table_path("rounds"), tables.ROUNDS).sort_values("round")
     if rows.empty:
@@ -236,7 +241,10 @@ def _print_rounds(ws) -> None:
         return
     cols = ["round", "n_pca", "k", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm", "v2v_centred_cm",
             "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "score_spearman", "seconds_total"]
-    print(rows[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    unit = profile_of(workspace_template(ws)).report_unit  # a head's errors are a few mm
+    shown = pd.DataFrame(in_unit(rows[cols].to_dict("records"), unit), columns=cols)
+    shown.columns = unit_headers(cols, unit)
+    print(shown.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
 
 
 def cmd_register(args) -> int:
@@ -494,6 +502,8 @@ def _config_flags(q) -> None:
     q.add_argument("--k", type=int, help="PCA components (default 11)")
     q.add_argument("--k-max", type=int, help="let the space grow with R_PCA: min(K_MAX, max(k, |R_PCA| // 2)) "
                    "components per round (default: k fixed, as the paper)")
+    q.add_argument("--bliss-weight", type=float, help="weight in the PCA of a registration BLiSS accepted, relative "
+                   "to a manual one, (0, 1] (default 1, the paper's plain PCA)")
     q.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
     q.add_argument("--ceiling-mm", type=float, help="absolute cap of the acceptance threshold, mm (default 20)")
     q.add_argument("--njf-epochs", type=int, help="training epochs of the deformation model per round")

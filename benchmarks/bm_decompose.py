@@ -1,6 +1,6 @@
 """Error decomposition of the per-scan path, stage by stage, against the synthetic ground truth (one thread).
 
-    .venv/bin/python -m benchmarks.bm_decompose [--workspace data/demo] [--scans N] [--no-oracles]
+    .venv/bin/python -m benchmarks.bm_decompose [--workspace data/demo] [--scans N] [--split eval] [--no-oracles]
                                                 [--final-from g,f] [--final NAME=VALUE ...] [--fit NAME=VALUE ...]
                                                 [--k K] [--pca-truths N] [--no-f] [--json OUT]
 
@@ -8,7 +8,9 @@ Round 1 conditions: the shape space is a PCA (k = 11) of the `registered_pca` ma
 correction + network) is trained on the `registered_deform` pairs from g(S) exactly as a round does (cached
 under data/benchmarks/decompose/, keyed by its inputs), and the `eval` scans are registered. `--k` and
 `--pca-truths N` (a space of N truths: the registered_pca ones, then unregistered ones) measure larger spaces;
-`--no-f` skips f (and its training). Per stage:
+`--no-f` skips f (and its training). The template and g's and f's settings are the workspace's template's
+(`--workspace` a head collection: anny-head), and so are the final fit's, which runs even where the template
+turns it off. Per stage:
 
 - floor: the true canonical body projected orthogonally onto the space (what no fit in the space can beat);
 - g: X0, posed with g's pose; f: X', posed with the registration's pose (what the round wrote before the final
@@ -48,7 +50,7 @@ from bliss_core.shape_space import fit_shape_space, project, reconstruct  # noqa
 from bliss_core.synth import load_truth  # noqa: E402
 from bliss_core.template import load_template  # noqa: E402
 from bliss_core.template_build import template_path  # noqa: E402
-from bliss_core.workspace import Workspace, load_scan  # noqa: E402
+from bliss_core.workspace import Workspace, load_scan, workspace_template  # noqa: E402
 
 STAGES = ("floor", "g", "f", "final(g)", "final(f)", "pose | true shape", "pose | floor shape")
 
@@ -96,6 +98,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--workspace", default=str(PROJECT / "data" / "demo"))
     p.add_argument("--scans", type=int, default=30, help="eval scans (the first N by id)")
+    p.add_argument("--split", default="eval", choices=("eval", "unregistered"),
+                   help="the scans measured: the eval split, or (to check settings chosen on eval elsewhere) the "
+                   "unregistered one (synthetic collections have the truth of every scan; the first --pca-truths "
+                   "of them are left out)")
     p.add_argument("--no-oracles", action="store_true", help="skip the two pose-only oracle fits")
     p.add_argument("--final", action="append", default=[], metavar="NAME=VALUE",
                    help="override a FinalFitConfig setting (a Python literal), e.g. --final laplacian_weight=10")
@@ -121,16 +127,16 @@ def main() -> None:
 
     torch.set_num_threads(1)
     overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.final)}
-    final_cfg = dataclasses.replace(BlissConfig().final_fit, **overrides)
-    template = load_template(template_path(PROJECT / "data"))
     ws = Workspace.open(args.workspace)
+    template = load_template(template_path(PROJECT / "data", workspace_template(ws)))
     scans = tables.read_table(ws.table_path("scans"), tables.SCANS)
     regs = tables.read_table(ws.table_path("registrations"), tables.REGISTRATIONS)
     manual = regs[regs.source == "manual"].set_index("scan_id")
     pca_ids = sorted(scans.scan_id[(scans.split == "registered_pca") & (scans.status == "ok")])
-    cfg = BlissConfig() if args.k is None else BlissConfig(k=args.k)
+    cfg = BlissConfig.coerce(None if args.k is None else {"k": args.k}, template=template.name)
     fit_overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.fit)}
     cfg = cfg.replace(fit=dataclasses.replace(cfg.fit, **fit_overrides))
+    final_cfg = dataclasses.replace(cfg.final_fit, enabled=True, **overrides)  # measured even where it is off
     shapes = tables.stack_verts(manual.loc[pca_ids, "verts"]).astype(np.float64)
     if args.pca_truths:
         more = sorted(scans.scan_id[(scans.split == "unregistered") & (scans.status == "ok")])
@@ -158,7 +164,8 @@ def main() -> None:
           f"final fit {final_cfg}")
 
     rows = []
-    eval_ids = sorted(scans.scan_id[(scans.split == "eval") & (scans.status == "ok")])[: args.scans]
+    eval_ids = sorted(set(scans.scan_id[(scans.split == args.split) & (scans.status == "ok")]) - set(pca_ids))
+    eval_ids = eval_ids[: args.scans]
     for scan_id in eval_ids:
         scan, gt = load_scan(ws, scan_id), load_truth(ws.truth_dir / f"{scan_id}.npz")
         truth = gt["canonical_verts"].astype(np.float64)
@@ -200,7 +207,7 @@ def main() -> None:
 
     stages = [s for s in STAGES if s in rows[0]["stages"]]
     med = lambda stage, key: float(np.median([r["stages"][stage][key] for r in rows]))  # noqa: E731
-    print(f"\n# {len(rows)} eval scans; medians, cm")
+    print(f"\n# {len(rows)} {args.split} scans; medians, cm")
     print(f"{'stage':20s} {'raw':>6s} {'centred':>8s} {'normal':>7s} {'tangent':>8s} {'posed':>6s} "
           f"{'>posed g':>9s} {'worst posed':>11s}")
     for s in stages:

@@ -49,6 +49,10 @@ class BlissConfig:
     """None: every round's space has k components (the paper). A number: the space grows with R_PCA, a round
     with n registrations using min(k_max, max(k, n // 2)) components (`components_for`): a larger space is only
     worth having with components to express it (docs/BENCHMARKS.md, "A space that grows")."""
+    bliss_weight: float = 1.0
+    """Weight in the PCA of a registration BLiSS accepted, relative to a manual one (1: the paper's plain PCA).
+    Below 1 its errors weigh less in the components while it still adds the body's shape: with a growing space
+    (k_max) the components otherwise model those errors (docs/BENCHMARKS.md, "which registrations enter R_PCA")."""
     fit: FitConfig = field(default_factory=FitConfig)
     """Settings of the projection g(S) (pose + shape fit)."""
     njf: NJFConfig = field(default_factory=NJFConfig)
@@ -85,6 +89,10 @@ class BlissConfig:
             raise ConfigError(f"k (PCA components) must be a positive integer, got {self.k!r}")
         if self.k_max is not None and (not is_int(self.k_max) or self.k_max < self.k):
             raise ConfigError(f"k_max must be null (k fixed) or an integer >= k = {self.k}, got {self.k_max!r}")
+        if isinstance(self.bliss_weight, bool) or not isinstance(self.bliss_weight, (int, float)) \
+                or not 0 < self.bliss_weight <= 1:
+            raise ConfigError(f"bliss_weight must be a number in (0, 1] (a BLiSS registration's weight in the PCA "
+                              f"relative to a manual one), got {self.bliss_weight!r}")
         if not isinstance(self.fit, FitConfig):
             raise ConfigError(f"fit must be a FitConfig, got {type(self.fit).__name__}")
         if not isinstance(self.njf, NJFConfig):
@@ -216,6 +224,8 @@ class BlissConfig:
             del data["final_fit"]["passes"], data["final_fit"]["restart_shape_prior"]
         if data["k_max"] is None:
             del data["k_max"]  # k fixed: as versions before a growing space hashed it
+        if data["bliss_weight"] == 1:
+            del data["bliss_weight"]  # the plain PCA: as versions before the weights hashed it
         if data["fit"]["max_shape_step"] is None:
             del data["fit"]["max_shape_step"]  # likewise before the cap on g's shape steps
         if data["fit"]["coarse_vertices"] is None:

@@ -206,6 +206,22 @@ def _cell(v) -> str:
     return str(v)
 
 
+UNIT_PER_CM = {"cm": 1.0, "mm": 10.0}
+"""A length in centimetres times this is the length in the unit (`TemplateProfile.report_unit`)."""
+
+
+def in_unit(rows: Sequence[Mapping], unit: str) -> list[dict]:
+    """Copies of table rows for display, their centimetre columns (`*_cm`, names kept) in `unit`."""
+    f = UNIT_PER_CM[unit]
+    return [{k: v * f if k.endswith("_cm") and isinstance(v, (int, float)) and not isinstance(v, bool) else v
+             for k, v in r.items()} for r in rows]
+
+
+def unit_headers(columns: Sequence[str], unit: str) -> list[str]:
+    """Column names for display beside `in_unit`: a centimetre column `x_cm` shown as `x_<unit>`."""
+    return [c[:-2] + unit if c.endswith("_cm") else c for c in columns]
+
+
 def markdown_table(rows: Sequence[Mapping], columns: Sequence[str] | None = None,
                    headers: Sequence[str] | None = None) -> str:
     """A markdown table of dict rows (floats to 3 decimals, NaN and None as n/a)."""
@@ -229,12 +245,16 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown cpu"
 
 
+def _missing(v) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v))
+
+
 def _fmt(v, unit: str) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f} {unit}"
+    return "n/a" if _missing(v) else f"{v:.2f} {unit}"
 
 
 def _fmt_rho(v) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:+.2f}"
+    return "n/a" if _missing(v) else f"{v:+.2f}"
 
 
 def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Sequence[Mapping],

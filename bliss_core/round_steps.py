@@ -102,7 +102,8 @@ def check_registrations(ws, regs: pd.DataFrame, template) -> None:
 
 def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
     """B_PCA = PCA(R_PCA): mean + k components of the canonical registrations of `r_pca` (manual rows first,
-    accepted bliss rows otherwise), saved as rounds/<n>/pca.npz with its version (content hash)."""
+    accepted bliss rows otherwise; a bliss row weighs `bliss_weight` against a manual one), saved as
+    rounds/<n>/pca.npz with its version (content hash)."""
     from bliss_core.shape_space import fit_shape_space, load_shape_space, save_shape_space
 
     t0 = time.perf_counter()
@@ -116,7 +117,12 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
         raise WorkspaceError(f"round {number}: no registration for {missing[:5]} in {ws.table_path('registrations')}")
     verts = tables.stack_verts(by_id.loc[list(r_pca), "verts"])  # (N, V, 3)
     k = cfg.components_for(len(r_pca))
+    weights = None  # the plain PCA
+    if cfg.bliss_weight != 1:
+        weights = np.where(by_id.loc[list(r_pca), "_manual"].to_numpy(), 1.0, cfg.bliss_weight)
     inputs = dict(ids=sha256_arrays(np.array(list(r_pca))), verts=sha256_arrays(verts), k=k)
+    if weights is not None:
+        inputs["bliss_weight"] = cfg.bliss_weight
     old = read_json(paths.pca_info)
     if old and old.get("inputs") == inputs and paths.pca.is_file():
         try:
@@ -125,7 +131,7 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
                 return dict(old, reused=True, seconds=time.perf_counter() - t0)
         except (OSError, ValueError):
             pass  # unreadable: rebuild below
-    space = fit_shape_space(verts.astype(np.float64), k=k)
+    space = fit_shape_space(verts.astype(np.float64), k=k, weights=weights)
     save_shape_space(space, paths.pca)
     info = dict(version=space.version, n_train=space.n_train, k=space.n_components, path=str(paths.pca),
                 explained=float(space.explained_variance_ratio.sum()), inputs=inputs)

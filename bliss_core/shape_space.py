@@ -186,21 +186,37 @@ def _top_eigvecs(g: np.ndarray, k: int) -> np.ndarray:
     return u[:, np.argsort(w)[::-1]]
 
 
-def _centred_blocks(flat: np.ndarray, mean: np.ndarray, dtype):
-    """Yield the centred data Xc = flat - mean in column blocks (N, blk) of `dtype`, left to right."""
+def _centred_blocks(flat: np.ndarray, mean: np.ndarray, dtype, row_scale: np.ndarray | None = None):
+    """Yield the centred data Xc = flat - mean in column blocks (N, blk) of `dtype`, left to right, each row
+    times `row_scale` (N,) when given."""
     n, d = flat.shape
     block = max(1, _BLOCK_BYTES // (8 * n))
     for s in range(0, d, block):
-        yield (flat[:, s:s + block] - mean[s:s + block]).astype(dtype, copy=False)
+        xc = (flat[:, s:s + block] - mean[s:s + block]).astype(dtype, copy=False)
+        yield xc if row_scale is None else xc * row_scale[:, None].astype(dtype)
 
 
-def fit_shape_space(verts, k: int = 11) -> ShapeSpace:
+def _check_weights(weights, n: int) -> np.ndarray | None:
+    if weights is None:
+        return None
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (n,) or not np.isfinite(w).all() or (w < 0).any():
+        raise ConfigError(f"weights must be {n} finite non-negative numbers, one per registration, got shape "
+                          f"{w.shape}" + ("" if w.shape != (n,) else f" with values {w.min():g}..{w.max():g}"))
+    if not w.sum() > 1:
+        raise ConfigError(f"the weights of the registrations sum to {w.sum():g}; they must sum to more than 1")
+    return w
+
+
+def fit_shape_space(verts, k: int = 11, weights=None) -> ShapeSpace:
     """PCA of N registrations: mean + the top-k principal components.
 
     Args:
         verts: (N, V, 3) registrations in template topology, canonical pose, metres (float32 or float64;
             never modified).
         k: number of components, 1 <= k <= min(N - 1, 3V) (the paper uses 11).
+        weights: (N,) non-negative weight of each registration (None: all 1): a weighted mean and scatter,
+            so that weight 2 counts a registration as two copies of it (stddev over sum(weights) - 1).
     Returns:
         ShapeSpace with k components.
     Raises:
@@ -219,13 +235,15 @@ def fit_shape_space(verts, k: int = 11) -> ShapeSpace:
         raise ConfigError(f"k = {k} exceeds the dimension 3V = {d} of the registrations.")
     flat = x.reshape(n, d)  # (N, D) vertex-major; a view for contiguous input
     m = min(k + _OVERSAMPLE, n - 1, d)  # working subspace: k plus a margin, for the refinement
+    w = _check_weights(weights, n)
+    scale = None if w is None else np.sqrt(w)  # rows of the centred data times sqrt(w): the weighted scatter
 
     # 1. mean
-    mean = flat.mean(axis=0, dtype=np.float64)  # (D,)
+    mean = flat.mean(axis=0, dtype=np.float64) if w is None else (w @ flat) / w.sum()  # (D,)
     # 2. Gram matrix G = Xc Xc^T (N, N), float32 for large N (then refined in float64 below)
     gram_dtype = np.float32 if n >= _F32_GRAM_MIN_N else np.float64
     gram = np.zeros((n, n))
-    for xc in _centred_blocks(flat, mean, gram_dtype):
+    for xc in _centred_blocks(flat, mean, gram_dtype, scale):
         gram += xc @ xc.T
     # 3. top-m eigenvectors of G = left singular vectors of Xc
     q = _top_eigvecs(gram, m)  # (N, m)
@@ -233,14 +251,14 @@ def fit_shape_space(verts, k: int = 11) -> ShapeSpace:
     # 4. float64 refinement: subspace iteration Q <- orth(G Q) with G applied as Xc (Xc^T Q), one pass each
     for _ in range(_REFINE_STEPS):
         y = np.zeros((n, m))
-        for xc in _centred_blocks(flat, mean, np.float64):
+        for xc in _centred_blocks(flat, mean, np.float64, scale):
             y += xc @ (xc.T @ q)  # (N, blk) @ (blk, m)
         q, _ = np.linalg.qr(y)
     #    then Rayleigh-Ritz: B = Q^T Xc (m, D) and its SVD
     b = np.empty((m, d))
     total_var = 0.0
     col = 0
-    for xc in _centred_blocks(flat, mean, np.float64):
+    for xc in _centred_blocks(flat, mean, np.float64, scale):
         b[:, col:col + xc.shape[1]] = q.T @ xc
         total_var += float(np.einsum("ij,ij->", xc, xc))
         col += xc.shape[1]
@@ -259,7 +277,7 @@ def fit_shape_space(verts, k: int = 11) -> ShapeSpace:
     return ShapeSpace(
         mean=mean.reshape(v, 3),
         components=comps,
-        stddev=sing / np.sqrt(n - 1),
+        stddev=sing / np.sqrt((n if w is None else w.sum()) - 1),
         explained_variance_ratio=sing**2 / total_var,
         n_train=n,
     )

@@ -48,6 +48,9 @@ class TemplateProfile:
     #: BlissConfig settings (a partial nested dict) that a workspace of this template starts from; the user's
     #: settings override them (`BlissConfig.coerce(config, template=...)`).
     config_defaults: dict = field(default_factory=dict)
+    #: The unit in which the benchmark report prints lengths: "cm" (a body) or "mm" (a head, whose errors are a
+    #: few millimetres). Tables keep centimetres (`*_cm` columns) whatever the template.
+    report_unit: str = "cm"
 
 
 BODY = TemplateProfile(
@@ -67,9 +70,11 @@ HEAD = TemplateProfile(
     trunk_prefixes=("root", "neck", "head", "jaw"), arm_bones=None,
     widest_axis="y", scan_height_range_m=(0.12, 0.6), check_standing=False, detect_up_axis=False,
     description="Anny's head and neck (4,200 vertices, no eyeballs or tongue), canonical neutral pose",
-    # the final fit's offsets slide along a head (its Chamfer drops below the truth's while v2v grows): on the
-    # small head demo it took the centred v2v of f's X' from 3.7 to 5.4 mm (docs/BENCHMARKS.md, *Heads*)
-    config_defaults={"final_fit": {"enabled": False}})
+    # the final fit at a head's scale: its errors are millimetres and its mesh ~3x finer than the body's, so a
+    # 3 mm reach and a stiffer Laplacian; one pass, the pose alone (the coefficients with it let the head slide).
+    # At the body's settings it took f's X' from 3.7 to 5.5 mm centred (docs/BENCHMARKS.md, *Heads*)
+    config_defaults={"final_fit": {"radius": 0.003, "laplacian_weight": 10000.0, "fit_betas": False, "passes": 1}},
+    report_unit="mm")
 
 PROFILES = {p.name: p for p in (BODY, HEAD)}
 

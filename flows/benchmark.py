@@ -5,7 +5,8 @@ copied; tables copied and, for some arms, re-split), run through the ordinary `b
 each resumes where it stopped; a finished arm (arm.json complete, same settings) is skipped:
 
 - pca_njf: BLiSS PCA + NJF; pca_only: BLiSS PCA only (deformer "none");
-- pca_njf_k_grows: BLiSS PCA + NJF with a space that grows with R_PCA (`BlissConfig.k_max`; beyond the paper);
+- pca_njf_k_grows: BLiSS PCA + NJF with a space that grows with R_PCA (`BlissConfig.k_max`), BLiSS's own
+  registrations at weight 0.1 in it (`BlissConfig.bliss_weight`); beyond the paper;
 - baseline_displacement / baseline_edge: the loop with the non-rigid baselines in place of NJF (BASELINE 1 / 2);
 - full_annotation: every scan but the eval split registered by hand (its ground truth), the unregistered
   ones split evenly between R_PCA and R_DEFORM; one round (the upper bound);
@@ -37,7 +38,7 @@ from bliss_core.errors import ConfigError, WorkspaceError
 from bliss_core.chamfer import kdtree_threads
 from bliss_core.config import BlissConfig, data_root
 from bliss_core.register import register_points, score_registration
-from bliss_core.report import machine_info
+from bliss_core.report import UNIT_PER_CM, machine_info
 from bliss_core.round_store import RoundPaths, read_json, utc_now, write_json
 from bliss_core.tables import EVALUATIONS
 from bliss_core.threads import set_compute_threads
@@ -97,7 +98,7 @@ ARM_TITLES = {
     "baseline_edge": "BASELINE 2 (edge-preserving non-rigid)",
     "pca_only": "BLiSS PCA only",
     "pca_njf": "BLiSS PCA + NJF",
-    "pca_njf_k_grows": "BLiSS PCA + NJF, k growing with R_PCA (k_max 60)",
+    "pca_njf_k_grows": "BLiSS PCA + NJF, k growing with R_PCA (k_max 60, BLiSS's registrations at weight 0.1)",
 }
 
 
@@ -119,7 +120,8 @@ def arms_of(scale: Scale) -> list[Arm]:
     arms = [Arm("pca_njf", "as_is", {}, scale.rounds),  # in the order they run (most needed first)
             Arm("full_annotation", "full", {}, 1),
             Arm("pca_only", "as_is", {"deformer": "none"}, scale.rounds),
-            Arm("pca_njf_k_grows", "as_is", {"k_max": 60}, scale.rounds),
+            # at weight 1 a large space models BLiSS's registration errors (docs/BENCHMARKS.md)
+            Arm("pca_njf_k_grows", "as_is", {"k_max": 60, "bliss_weight": 0.1}, scale.rounds),
             Arm("baseline_displacement", "as_is", {"deformer": "displacement"}, scale.side_rounds),
             Arm("baseline_edge", "as_is", {"deformer": "edge"}, scale.side_rounds)]
     arms += [Arm(f"label_{round(100 * f)}", "label", {}, scale.side_rounds, f) for f in scale.label_fractions]
@@ -473,8 +475,9 @@ def _ratio(a, b) -> float:
     return a / b if b and math.isfinite(a) and math.isfinite(b) else math.nan
 
 
-def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame, generic: pd.DataFrame | None = None) -> list[dict]:
-    """The paper's ratios as targets: met or missed, with the measured value."""
+def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame, generic: pd.DataFrame | None = None,
+            unit: str = "cm") -> list[dict]:
+    """The paper's ratios as targets: met or missed, with the measured value (lengths in `unit`)."""
     out = []
 
     def add(target, value, met, note=""):
@@ -486,9 +489,10 @@ def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame, generic: pd.Data
     for name in ("baseline_displacement", "baseline_edge"):
         r = _ratio(t2.get(name, {}).get("v2v_cm", math.nan), bliss)
         add(f"{ARM_TITLES[name]} at least 2x worse than BLiSS (v2v ratio >= 2)", r, r >= 2 if math.isfinite(r) else None)
-    po = rounds[rounds["arm"] == "pca_only"].sort_values("round")["v2v_centred_pca_cm"].to_numpy()
+    po = UNIT_PER_CM[unit] * rounds[rounds["arm"] == "pca_only"].sort_values("round")["v2v_centred_pca_cm"].to_numpy()
     improving = len(po) >= 2 and bool(np.all(np.diff(po) < 0))
-    add("PCA only improving round over round (eval v2v per round)", " -> ".join(f"{v:.3f}" for v in po) or "n/a",
+    add(f"PCA only improving round over round (eval v2v per round, {unit})",
+        " -> ".join(f"{v:.3f}" for v in po) or "n/a",
         improving if len(po) >= 2 else None)
     if len(peer):
         r = _ratio(float(peer["peer_v2v_centred_cm"].mean()), float(peer["bliss_v2v_centred_cm"].mean()))
@@ -506,11 +510,22 @@ def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame, generic: pd.Data
     return out
 
 
+def report_unit(workspace: str) -> str:
+    """The unit the benchmark report of a collection prints lengths in: its template's (`TemplateProfile`)."""
+    from bliss_core.template_profile import profile_of
+
+    return profile_of(workspace_template(Workspace.open(workspace))).report_unit
+
+
 def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm], source: str,
                  heat: dict | None, diversity: dict | None) -> Path:
-    """report.md and the figures and tables that come from the arms' tables."""
-    from bliss_core.report import markdown_table, render_histograms, render_lines
+    """report.md and the figures and tables that come from the arms' tables. Lengths are printed in the
+    collection's template's unit (`report_unit`: mm for heads); the Parquet tables keep centimetres."""
+    from bliss_core.report import in_unit, markdown_table, render_histograms, render_lines, unit_headers
 
+    unit = report_unit(source)
+    per_cm = UNIT_PER_CM[unit]
+    body = unit == "cm"  # the paper's figures are for bodies (CAESAR), in cm
     done = _finished_arms(bench_dir, arms)
     rounds, evals, scores = _arm_tables(bench_dir, done)
     md = [f"# BLiSS benchmark ({scale_name} scale)", ""]
@@ -538,35 +553,37 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     full = next((r["v2v_cm"] for r in t2 if r["arm"] == "full_annotation"), math.nan)
     for r in t2:
         r["vs_full"] = _ratio(r["v2v_cm"], full)
-    md += ["## Table 2 analogue: v2v and v2p (cm) on R_EVAL", "",
+    md += [f"## Table 2 analogue: v2v and v2p ({unit}) on R_EVAL", "",
            "Last round of each arm; v2v is the paper's (centred canonical), beside the raw canonical v2v and the "
            "posed v2v in the scan's frame. PCA only is scored on X0, the others on the registration (the deformer's "
            "X' after the final fit). "
            "|R_PCA| at the start and after the last round's acceptances. Arms run different numbers of rounds "
            "(see the scale), so the last column compares every arm after its first round.", "",
-           markdown_table(t2, ["method", "rounds", "n_pca_start", "n_pca_final", "n_deform", "n_eval", "n_u", "v2v_cm",
-                               "v2v_median_cm", "v2v_raw_cm", "posed_v2v_cm", "v2p_cm", "vs_full", "v2v_round1_cm"],
+           markdown_table(in_unit(t2, unit),
+                          ["method", "rounds", "n_pca_start", "n_pca_final", "n_deform", "n_eval", "n_u", "v2v_cm",
+                           "v2v_median_cm", "v2v_raw_cm", "posed_v2v_cm", "v2p_cm", "vs_full", "v2v_round1_cm"],
                           ["method", "rounds", "R_PCA start", "R_PCA end", "R_DEFORM", "R_EVAL", "U", "v2v mean",
                            "v2v median", "raw v2v mean", "posed v2v mean", "v2p mean", "v2v / FULL",
                            "v2v mean, round 1"]),
            "", "Paper (CAESAR, 429 registrations): FULL 0.87, BASELINE 1 3.11, BASELINE 2 3.26, PCA only 1.31, "
-           "PCA + NJF 0.90 cm.", ""]
+           "PCA + NJF 0.90 cm." if body else "The paper's face experiment gives no figures to compare with; its body "
+           "figures (cm) are for CAESAR bodies.", ""]
 
     # rounds of every arm
+    round_columns = ["arm", "round", "n_pca", "k", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm",
+                     "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "score_spearman", "seconds_total"]
     md += ["## Rounds of every arm", "",
-           markdown_table(rounds.sort_values(["arm", "round"]).to_dict("records"),
-                          ["arm", "round", "n_pca", "k", "n_pending", "threshold_mm", "n_accepted",
-                           "v2v_centred_pca_cm", "v2v_centred_cm", "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "score_spearman",
-                           "seconds_total"]), ""]
+           markdown_table(in_unit(rounds.sort_values(["arm", "round"]).to_dict("records"), unit), round_columns,
+                          unit_headers(round_columns, unit)), ""]
 
     # Figure 3
     main = next((a.name for a in done if a.name == "pca_njf"), done[0].name)
     panels = {}
     for n in sorted(evals.loc[evals["arm"] == main, "round"].unique()):
         e = evals[(evals["arm"] == main) & (evals["round"] == n)]
-        panels[f"round {n}"] = {"PCA only (X0)": e["v2v_centred_pca_cm"].tolist(),
-                                "registration": e["v2v_centred_cm"].tolist()}
-    _write_png(render_histograms(panels, xlabel="eval v2v, centred (cm)", title=f"{main}: eval v2v per round"),
+        panels[f"round {n}"] = {"PCA only (X0)": (per_cm * e["v2v_centred_pca_cm"]).tolist(),
+                                "registration": (per_cm * e["v2v_centred_cm"]).tolist()}
+    _write_png(render_histograms(panels, xlabel=f"eval v2v, centred ({unit})", title=f"{main}: eval v2v per round"),
                bench_dir / "fig3_histograms.png")
     md += ["## Figure 3 analogue", "", f"Eval v2v per round ({main}):", "", "![histograms](fig3_histograms.png)", ""]
     if heat:
@@ -583,25 +600,26 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
                "of random Anny bodies from Anny's own phenotype distribution (ages 0-90 y, children included; the "
                "collection's bodies are adults 18-65 y), with the collection's local changes or without "
                "(`bliss_core.generic_space`). v2v is the paper's (centred canonical), posed v2v in the scan's "
-               "frame; g: the X0 of the projection alone; floor: the true body projected on the space (means, cm; "
+               f"frame; g: the X0 of the projection alone; floor: the true body projected on the space (means, {unit}; "
                "seconds: median per scan).", "",
-               markdown_table(generic.to_dict("records"),
+               markdown_table(in_unit(generic.to_dict("records"), unit),
                               ["space", "n_train", "k", "n_scans", "v2v_cm", "v2v_median_cm", "v2v_raw_cm", "v2p_cm",
                                "posed_v2v_cm", "v2v_g_cm", "floor_v2v_cm", "seconds"],
                               ["space", "shapes", "k", "scans", "v2v mean", "v2v median", "raw v2v mean", "v2p mean",
                                "posed v2v mean", "g's X0 v2v", "floor v2v", "s / scan"]),
-               "", "Paper (v2v / v2p, cm): SMPL (3,800 registrations, k = 11) 1.72 / 0.62, STAR (15,000) 2.15 / 0.58, "
-               "GHUM-PCA (64,000) 6.74 / 3.01, GHUM-VAE 5.89 / 2.63, BLiSS (200) 0.90 / 0.65. The synthetic "
-               "collection is drawn from Anny itself, so a generic Anny space is closer to its bodies than SMPL's "
-               "is to CAESAR's.", ""]
+               "", ("Paper (v2v / v2p, cm): SMPL (3,800 registrations, k = 11) 1.72 / 0.62, STAR (15,000) 2.15 / "
+                    "0.58, GHUM-PCA (64,000) 6.74 / 3.01, GHUM-VAE 5.89 / 2.63, BLiSS (200) 0.90 / 0.65. " if body
+                    else "") + "The synthetic collection is drawn from Anny itself, so a generic Anny space is "
+               "closer to its bodies than SMPL's is to CAESAR's.", ""]
 
     # Table 4 and modes
     if diversity:
         md += ["## Table 4 analogue: diversity", "",
                f"Farthest-point sampling of {diversity['n_samples']} shapes from {diversity['n_pool']} random ones "
-               "(z ~ N(0, I)) of each space; mean distance (RMS vertex distance, cm) from each row's samples to the "
-               "nearest sample of each column's space (own space: nearest other sample).", "",
-               markdown_table(diversity["rows"]), "",
+               f"(z ~ N(0, I)) of each space; mean distance (RMS vertex distance, {unit}) from each row's samples to "
+               "the nearest sample of each column's space (own space: nearest other sample).", "",
+               markdown_table([{k: v * per_cm if k.startswith("to ") else v for k, v in r.items()}
+                               for r in diversity["rows"]]), "",
                "## Shape modes (Figure 5 analogue)", "", "![shape modes](fig5_shape_modes.png)", ""]
 
     # peer
@@ -618,8 +636,10 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
                "X0's skinning transforms. Seconds: BLiSS per scan = projection + NJF + final fit + score (median); "
                "peer = nricp_amberg alone (median), on top of the projection it starts from. v2v is the paper's "
                "(centred canonical); posed v2v is in the scan's frame.", "",
-               markdown_table(summary, ["method", "v2v_centred_cm", "v2v_cm", "v2p_cm", "posed_v2v_cm", "seconds"],
-                              ["method", "v2v (cm)", "raw canonical v2v (cm)", "v2p (cm)", "posed v2v (cm)",
+               markdown_table(in_unit(summary, unit), ["method", "v2v_centred_cm", "v2v_cm", "v2p_cm", "posed_v2v_cm",
+                                                       "seconds"],
+                              ["method", f"v2v ({unit})", f"raw canonical v2v ({unit})", f"v2p ({unit})",
+                               f"posed v2v ({unit})",
                                "s / scan"]), ""]
 
     # label efficiency
@@ -628,18 +648,20 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
     for a in sorted(label, key=lambda a: a.fraction):
         r = rounds[rounds["arm"] == a.name].sort_values("round")
         series[f"{a.name} (start {int(r['n_pca'].iloc[0])} + {int(r['n_deform'].iloc[0])})"] = (
-            r["round"].tolist(), r["v2v_centred_cm"].tolist())
+            r["round"].tolist(), (per_cm * r["v2v_centred_cm"]).tolist())
         rows += [dict(arm=a.name, start=f"{int(r['n_pca'].iloc[0])} + {int(r['n_deform'].iloc[0])}", round=int(x.round),
                       n_pca=int(x.n_pca), v2v_centred_cm=x.v2v_centred_cm, v2v_centred_pca_cm=x.v2v_centred_pca_cm)
                  for x in r.itertuples()]
     if rows:
         _write_parquet(pd.DataFrame(rows), bench_dir / "label_efficiency.parquet")
-        _write_png(render_lines(series, xlabel="round", ylabel="eval v2v (centred), PCA + NJF (cm)",
+        _write_png(render_lines(series, xlabel="round", ylabel=f"eval v2v (centred), PCA + NJF ({unit})",
                                 title="label efficiency: fewer starting registrations"),
                    bench_dir / "label_efficiency.png")
         md += ["## Label efficiency", "",
                "BLiSS PCA + NJF started from fewer manual registrations (the rest join U; k lowered to |R_PCA| - 1 "
-               "where needed).", "", markdown_table(rows), "", "![label efficiency](label_efficiency.png)", ""]
+               "where needed).", "",
+               markdown_table(in_unit(rows, unit), list(rows[0]), unit_headers(list(rows[0]), unit)), "",
+               "![label efficiency](label_efficiency.png)", ""]
 
     # speed
     speed = []
@@ -694,7 +716,7 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
         md += [f"Prefect's overhead: {overhead} is not there (benchmarks/bm_round.py writes it).", ""]
 
     # targets
-    tg = targets({r["arm"]: r for r in t2}, rounds, peer, generic)
+    tg = targets({r["arm"]: r for r in t2}, rounds, peer, generic, unit)
     _write_parquet(pd.DataFrame([dict(t, measured=str(t["measured"])) for t in tg]), bench_dir / "targets.parquet")
     md += ["## The paper's targets", "",
            markdown_table([dict(t, met="n/a" if t["met"] is None else ("met" if t["met"] else "missed")) for t in tg],

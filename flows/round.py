@@ -48,10 +48,10 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     template .npz (default: the workspace's template, workspace.json, under the data root).
     """
     t_start = time.perf_counter()
-    # bad settings fail here, before any work; the workspace template's defaults under them
-    cfg = BlissConfig.coerce(config, template=workspace_template(Workspace.open(workspace)))
-    log = get_run_logger()
     ws = Workspace.open(workspace)
+    # bad settings fail here, before any work; the workspace template's defaults under them
+    cfg = BlissConfig.coerce(config, template=workspace_template(ws))
+    log = get_run_logger()
     workspace = str(ws.root)
     plan = start_round(workspace, number, cfg.to_dict(), resolve_template(template, workspace))
     timings = {}

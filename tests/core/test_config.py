@@ -25,7 +25,7 @@ class TestBlissConfig:
         {"chamfer_trim_fraction": 1.0}, {"rounds": 0}, {"max_workers": -2}, {"torch_threads": 0},
         {"task_runner": "ray"}, {"use_njf": "yes"}, {"deformer": "cpd"}, {"dask_address": ""}, {"njf": {"epochs": 0}},
         {"fit": {"fine_points": 0}}, {"fit": {"coarse_points": "many"}}, {"colour": "blue"}, {"njf": {"wdth": 3}},
-        {"k_max": 5}, {"k_max": 30.5},
+        {"k_max": 5}, {"k_max": 30.5}, {"bliss_weight": 0}, {"bliss_weight": 1.5}, {"bliss_weight": True},
     ])
     def test_bad_values_raise_config_error_naming_the_setting(self, bad):
         with pytest.raises(ConfigError) as err:
@@ -46,6 +46,10 @@ class TestBlissConfig:
         grows = BlissConfig(k_max=60)
         assert [grows.components_for(n) for n in (12, 20, 23, 40, 121, 1000)] == [11, 11, 11, 20, 60, 60]
         assert grows.digest() != BlissConfig().digest()  # and k_max null hashes as before it existed (below)
+
+    def test_a_bliss_weight_of_one_is_the_plain_pca_and_hashes_as_before_it_existed(self):
+        assert BlissConfig(bliss_weight=1.0).digest() == BlissConfig().digest()
+        assert BlissConfig(bliss_weight=0.1).digest() != BlissConfig().digest()
 
     def test_not_a_mapping_is_refused(self):
         with pytest.raises(ConfigError):

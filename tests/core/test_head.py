@@ -189,8 +189,9 @@ def test_a_head_workspace_starts_from_its_templates_settings_and_the_users_overr
 
     assert BlissConfig.coerce(None, template="anny-7k") == BlissConfig()  # the body's are the defaults
     head = BlissConfig.coerce({"k": 9, "final_fit": {"radius": 0.01}}, template="anny-head")
-    assert (head.k, head.final_fit.enabled, head.final_fit.radius) == (9, False, 0.01)
-    assert BlissConfig.coerce({"final_fit": {"enabled": True}}, template="anny-head").final_fit.enabled
+    assert (head.k, head.final_fit.radius, head.final_fit.laplacian_weight) == (9, 0.01, 10000.0)  # merged
+    assert head.final_fit.enabled and not head.final_fit.fit_betas
+    assert not BlissConfig.coerce({"final_fit": {"enabled": False}}, template="anny-head").final_fit.enabled
     given = BlissConfig()
     assert BlissConfig.coerce(given, template="anny-head") is given  # a whole config is taken as it is
 
@@ -202,7 +203,8 @@ HEAD_TEST_CONFIG = dict(k=8, max_workers=1,
 """Small enough for the tiny head preset (12 registered_pca scans) on two cores."""
 
 
-def test_a_tiny_head_round_registers_head_scans_in_head_topology(tiny_head_workspace, head_template, tmp_path):
+def test_a_tiny_head_round_registers_head_scans_in_head_topology(tiny_head_workspace, head_template, tmp_path,
+                                                                capsys):
     from bliss_core.metrics import v2v_centred_cm
     from bliss_core.round import run_round
     from bliss_core.round_store import RoundPaths, read_json
@@ -215,7 +217,13 @@ def test_a_tiny_head_round_registers_head_scans_in_head_topology(tiny_head_works
     assert (row["n_pca"], row["n_pending"]) == (12, 6) and 0 < row["n_accepted"] <= 6
     info = read_json(RoundPaths.of(ws, 1).info)
     assert info["template"]["name"] == "anny-head"
-    assert info["config"]["final_fit"]["enabled"] is False  # the head's default, under the test's settings
+    assert info["config"]["final_fit"]["radius"] == 0.003  # the head's default, under the test's settings
+    from bliss_cli import _print_rounds
+
+    _print_rounds(ws)  # `bliss status` prints a head's lengths in mm, the table keeps cm
+    header, line = capsys.readouterr().out.splitlines()[:2]
+    mm = float(line.split()[header.split().index("v2v_centred_mm")])
+    assert mm == pytest.approx(10 * row["v2v_centred_cm"], abs=0.01) and "v2v_centred_cm" not in header
     candidates = tables.read_table(ws.table_path("candidates"), tables.CANDIDATES)
     assert len(candidates) == 6 and all(len(v) == 3 * head_template.n_verts for v in candidates["verts"])
     evaluations = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)

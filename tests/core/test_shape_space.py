@@ -282,3 +282,24 @@ def test_unreadable_and_missing_files(tmp_path):
         load_shape_space(junk)
     with pytest.raises(FileNotFoundError, match="no shape-space file"):
         load_shape_space(tmp_path / "absent.npz")
+
+
+def test_a_weight_of_two_counts_a_registration_twice():
+    rng = np.random.default_rng(3)
+    verts = rng.normal(size=(12, 40, 3))
+    weighted = fit_shape_space(verts, k=5, weights=np.r_[2.0, np.ones(11)])
+    doubled = fit_shape_space(np.concatenate([verts[:1], verts]), k=5)
+    np.testing.assert_allclose(weighted.mean, doubled.mean, atol=1e-12)
+    np.testing.assert_allclose(weighted.stddev, doubled.stddev, rtol=1e-10)
+    np.testing.assert_allclose(np.abs(weighted.components), np.abs(doubled.components), atol=1e-9)
+    light = fit_shape_space(verts, k=5, weights=np.r_[0.01, np.ones(11)])  # the first barely counts
+    np.testing.assert_allclose(light.mean, np.concatenate([verts[:1] * 0.01, verts[1:]]).sum(0) / 11.01, atol=1e-12)
+
+
+@pytest.mark.parametrize("weights, match", [
+    (np.ones(11), "12 finite non-negative"), (np.r_[-1.0, np.ones(11)], "non-negative"),
+    (np.r_[np.nan, np.ones(11)], "finite"), (np.zeros(12), "sum to more than 1"),
+])
+def test_bad_weights_are_rejected(weights, match):
+    with pytest.raises(ConfigError, match=match):
+        fit_shape_space(np.random.default_rng(0).normal(size=(12, 10, 3)), k=3, weights=weights)

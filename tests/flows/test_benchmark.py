@@ -42,10 +42,13 @@ def test_every_arm_runs_and_the_report_has_its_sections(benchmarked):
     assert (rounds.loc[rounds.arm == "pca_njf", "k"] == k).all()
     grows = rounds[rounds.arm == "pca_njf_k_grows"]
     assert len(grows) and (grows.k == [max(k, n // 2) for n in grows.n_pca]).all()
+    grown = read_json(bench / "arms" / "pca_njf_k_grows" / "rounds" / "001" / "round.json")["config"]
+    assert grown["bliss_weight"] == 0.1 and grown["k_max"] == 60  # BLiSS's registrations weigh less in it
     text = (bench / "report.md").read_text()
     for heading in ("Table 2 analogue", "Figure 3 analogue", "Table 3 analogue", "Table 4 analogue", "Shape modes",
                     "Peer: trimesh", "Label efficiency", "Speed", "The paper's targets"):
         assert f"## {heading}" in text, heading
+    assert "## Table 2 analogue: v2v and v2p (cm)" in text  # a body collection: centimetres
     assert "prefect_overhead.json" in text  # quoted, or said to be missing
 
 
@@ -155,3 +158,16 @@ def test_bad_requests_are_refused(benchmarked):
         benchmark(str(ws), scale="huge")
 
 
+def test_report_unit_follows_the_template(tmp_path):
+    """A head collection's report prints millimetres (its errors are a few mm), a body's centimetres; the tables
+    keep centimetres, only the displayed copies change."""
+    from bliss_core.report import in_unit
+    from bliss_core.workspace import Workspace
+    from flows.benchmark import report_unit
+
+    body, head = Workspace.create(tmp_path / "body"), Workspace.create(tmp_path / "head", template="anny-head")
+    assert (report_unit(str(body.root)), report_unit(str(head.root))) == ("cm", "mm")
+    row = dict(method="PCA only", rounds=3, v2v_cm=0.37, vs_full=1.1, n_eval=30)
+    shown = in_unit([row], "mm")[0]
+    assert shown == dict(method="PCA only", rounds=3, v2v_cm=pytest.approx(3.7), vs_full=1.1, n_eval=30)
+    assert row["v2v_cm"] == 0.37 and in_unit([row], "cm") == [row]

@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 import trimesh
 
@@ -81,6 +82,32 @@ def test_a_growing_space_gets_its_components_from_the_size_of_r_pca(tiny_workspa
     plan = start_round.fn(str(ws), 1, dict(PCA_ONLY, k=4, k_max=9), template_file)
     pca = rebuild_pca.fn(str(ws), 1, plan["r_pca"])  # 12 registrations: 12 // 2 = 6 components, within 4..9
     assert pca["k"] == 6 and load_shape_space(pca["path"]).n_components == 6
+
+
+def test_a_bliss_registration_weighs_bliss_weight_in_the_space(tiny_workspace, tmp_path, template_file):
+    """R_PCA with one registration BLiSS accepted: at bliss_weight w the space is the weighted PCA (that row at
+    weight w, the manual ones at 1), not the plain one."""
+    from bliss_core.shape_space import fit_shape_space, load_shape_space
+
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    regs = _table(ws, "registrations", tables.REGISTRATIONS)
+    scans = _table(ws, "scans")
+    extra = sorted(scans.scan_id[scans.split == "unregistered"])[0]
+    odd = tables.list_to_verts(regs.verts.iloc[0]) * np.array([1.3, 1.0, 0.8])  # far from every manual shape
+    bliss_row = regs.iloc[[0]].assign(scan_id=extra, source="bliss", round=1, verts=[odd.ravel().tolist()])
+    tables.write_table("registrations", pd.concat([regs, bliss_row], ignore_index=True),
+                       ws / "tables" / "registrations.parquet")
+    plan = start_round.fn(str(ws), 2, dict(PCA_ONLY, k=4, bliss_weight=0.25), template_file)
+    r_pca = list(plan["r_pca"])
+    assert extra in r_pca  # an accepted registration of an earlier round
+    space = load_shape_space(rebuild_pca.fn(str(ws), 2, r_pca)["path"])
+    manual = regs[regs.source == "manual"].set_index("scan_id")
+    verts = np.stack([tables.list_to_verts(manual.loc[i, "verts"]) if i != extra else odd for i in r_pca])
+    weights = np.where(np.array(r_pca) == extra, 0.25, 1.0)
+    expected, plain = fit_shape_space(verts, k=4, weights=weights), fit_shape_space(verts, k=4)
+    np.testing.assert_allclose(space.mean, expected.mean, atol=1e-9)
+    np.testing.assert_allclose(space.stddev, expected.stddev, rtol=1e-6)
+    assert not np.allclose(space.stddev, plain.stddev, rtol=1e-3)
 
 
 def test_register_scan_stores_the_candidate_and_reuses_it(pca_round):

@@ -231,9 +231,7 @@ def _print_rounds(ws) -> None:
     import pandas as pd
 
     from bliss_core import tables
-    from bliss_core.report import in_unit, unit_headers
-    from bliss_core.template_profile import profile_of
-    from bliss_core.workspace import workspace_template
+    from bliss_core.report import in_unit, unit_headers, workspace_unit
 
     rows = tables.read_table(ws.table_path("rounds"), tables.ROUNDS).sort_values("round")
     if rows.empty:
@@ -241,7 +239,7 @@ def _print_rounds(ws) -> None:
         return
     cols = ["round", "n_pca", "k", "n_pending", "threshold_mm", "n_accepted", "v2v_centred_pca_cm", "v2v_centred_cm",
             "posed_v2v_cm", "v2v_pca_cm", "v2v_cm", "score_spearman", "seconds_total"]
-    unit = profile_of(workspace_template(ws)).report_unit  # a head's errors are a few mm
+    unit = workspace_unit(ws)  # a head's errors are a few mm
     shown = pd.DataFrame(in_unit(rows[cols].to_dict("records"), unit), columns=cols)
     shown.columns = unit_headers(cols, unit)
     print(shown.to_string(index=False, float_format=lambda v: f"{v:.2f}"))

@@ -22,6 +22,10 @@ __all__ = ["machine_info", "markdown_table", "render_error_maps", "render_histog
            "render_lines", "render_scans_png", "render_shape_modes", "write_round_report", "write_mesh_ply"]
 
 
+UNIT_PER_CM = {"cm": 1.0, "mm": 10.0}
+"""A length in centimetres times this is the length in the unit (`TemplateProfile.report_unit`)."""
+
+
 def _figure(width: float, height: float):
     import matplotlib
 
@@ -107,15 +111,15 @@ def write_mesh_ply(path: Path, verts, faces) -> Path:
 
 
 def render_error_maps(verts_by_title: Mapping[str, np.ndarray], errors_by_title: Mapping[str, np.ndarray], faces,
-                      *, title: str, vmax_cm: float | None = None) -> bytes:
+                      *, title: str, vmax_cm: float | None = None, unit: str = "cm") -> bytes:
     """One column per entry (e.g. per round): the mesh (V, 3) coloured by its per-vertex error (V,) in cm,
-    front view above and back view below, with one shared colour scale."""
+    front view above and back view below, with one shared colour scale; labelled in `unit` ("cm" or "mm")."""
     from matplotlib import cm, colors
 
     faces = np.asarray(faces)
     names = list(verts_by_title)
-    errs = {n: np.asarray(errors_by_title[n], np.float64) for n in names}
-    vmax = vmax_cm or max(float(np.percentile(e, 98)) for e in errs.values()) or 1.0
+    errs = {n: UNIT_PER_CM[unit] * np.asarray(errors_by_title[n], np.float64) for n in names}
+    vmax = (vmax_cm and UNIT_PER_CM[unit] * vmax_cm) or max(float(np.percentile(e, 98)) for e in errs.values()) or 1.0
     norm = colors.Normalize(0.0, vmax)
     cmap = cm.get_cmap("inferno") if hasattr(cm, "get_cmap") else __import__("matplotlib").colormaps["inferno"]
     fig = _figure(2.2 * len(names) + 0.8, 6.4)
@@ -124,10 +128,10 @@ def render_error_maps(verts_by_title: Mapping[str, np.ndarray], errors_by_title:
         face_err = errs[name][faces].mean(axis=1)  # (F,) mean of the corners
         for i, back in enumerate((False, True)):
             _draw_mesh(axes[i, j], verts_by_title[name], faces, face_err, back=back, cmap=cmap, norm=norm)
-        axes[0, j].set_title(f"{name}\nmean {errs[name].mean():.2f} cm", fontsize=9)
+        axes[0, j].set_title(f"{name}\nmean {errs[name].mean():.2f} {unit}", fontsize=9)
     fig.subplots_adjust(left=0.02, right=0.86, top=0.88, bottom=0.02, wspace=0.05, hspace=0.05)
     fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), cax=fig.add_axes([0.89, 0.2, 0.02, 0.6]),
-                 label="vertex error (cm)")
+                 label=f"vertex error ({unit})")
     fig.suptitle(title, fontsize=10)
     return _png(fig)
 
@@ -206,15 +210,19 @@ def _cell(v) -> str:
     return str(v)
 
 
-UNIT_PER_CM = {"cm": 1.0, "mm": 10.0}
-"""A length in centimetres times this is the length in the unit (`TemplateProfile.report_unit`)."""
-
-
 def in_unit(rows: Sequence[Mapping], unit: str) -> list[dict]:
     """Copies of table rows for display, their centimetre columns (`*_cm`, names kept) in `unit`."""
     f = UNIT_PER_CM[unit]
     return [{k: v * f if k.endswith("_cm") and isinstance(v, (int, float)) and not isinstance(v, bool) else v
              for k, v in r.items()} for r in rows]
+
+
+def workspace_unit(ws) -> str:
+    """The unit in which lengths of workspace `ws` are shown: its template's (`TemplateProfile.report_unit`)."""
+    from bliss_core.template_profile import profile_of
+    from bliss_core.workspace import workspace_template
+
+    return profile_of(workspace_template(ws)).report_unit
 
 
 def unit_headers(columns: Sequence[str], unit: str) -> list[str]:
@@ -265,12 +273,15 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
     from bliss_core.round_store import round_config
 
     registered = f"PCA + {round_config(ws, number).deformer} + final fit"
+    unit = workspace_unit(ws)  # a head's errors are a few mm
+    per_cm = UNIT_PER_CM[unit]
+    length = lambda key: _fmt(None if _missing(row[key]) else per_cm * row[key], unit)  # noqa: E731
     evals = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)
     evals = evals[(evals["round"] == number) & (evals["model_version"] == model_version)]
     images = []
     if len(evals):
-        png = render_histogram_png({"PCA only": evals["v2v_centred_pca_cm"], registered: evals["v2v_centred_cm"]},
-                                   xlabel="v2v, centred (cm)", title=f"round {number}: held-out v2v error")
+        png = render_histogram_png({"PCA only": per_cm * evals["v2v_centred_pca_cm"],
+                                    registered: per_cm * evals["v2v_centred_cm"]}, xlabel=f"v2v, centred ({unit})", title=f"round {number}: held-out v2v error")
         (ws.reports_dir / f"round-{number:03d}-v2v.png").write_bytes(png)
         images.append(("held-out v2v", png))
     png = render_histogram_png({"candidates": [s["chamfer_mm"] for s in scores]}, xlabel="Chamfer to the scan (mm)",
@@ -287,9 +298,9 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
         f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
         f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = best {_fmt(th['min_mm'], 'mm')} + spread "
         f"{_fmt(th['std_mm'], 'mm')}{cap}",
-        f"- held-out v2v (the paper's, centred): PCA only {_fmt(row['v2v_centred_pca_cm'], 'cm')}, {registered} "
-        f"{_fmt(row['v2v_centred_cm'], 'cm')}; posed registration in the scan's frame "
-        f"{_fmt(row['posed_v2v_cm'], 'cm')}; raw canonical {_fmt(row['v2v_pca_cm'], 'cm')} / {_fmt(row['v2v_cm'], 'cm')}"
+        f"- held-out v2v (the paper's, centred): PCA only {length('v2v_centred_pca_cm')}, {registered} "
+        f"{length('v2v_centred_cm')}; posed registration in the scan's frame {length('posed_v2v_cm')}; raw "
+        f"canonical {length('v2v_pca_cm')} / {length('v2v_cm')}"
         + (f" over {len(evals)} scans" if len(evals) else ""),
         f"- how the score ranks registrations by their true error (Spearman of the score with the centred v2v "
         f"over the held-out scans): {_fmt_rho(row.get('score_spearman'))}; g's fit Chamfer "

@@ -297,7 +297,7 @@ def _arm_ws(bench_dir: Path, name: str) -> Workspace:
 def heat_maps(bench_dir: str, arm_name: str) -> dict:
     """Per-vertex error (cm) of X' for the first eval scan, re-registered with each round's model of the arm."""
     from bliss_core.metrics import per_vertex_error_cm
-    from bliss_core.report import render_error_maps
+    from bliss_core.report import render_error_maps, workspace_unit
     from bliss_core.synth import load_truth
     from bliss_core.workspace import load_scan
     from tasks import MODELS
@@ -323,7 +323,8 @@ def heat_maps(bench_dir: str, arm_name: str) -> dict:
         rows.append(dict(round=n, scan_id=scan_id, v2v_cm=float(errors[key].mean()),
                          vertex_error_cm=errors[key].astype(np.float32)))
     faces = MODELS.round_model(ws, done[-1]).template.faces
-    _write_png(render_error_maps(verts, errors, faces, title=f"{arm_name}: per-vertex error of eval scan {scan_id}"),
+    _write_png(render_error_maps(verts, errors, faces, title=f"{arm_name}: per-vertex error of eval scan {scan_id}",
+                                 unit=workspace_unit(ws)),
                bench / "fig3_heatmaps.png")
     _write_parquet(pd.DataFrame(rows), bench / "heatmaps.parquet")
     return dict(scan_id=scan_id, rounds=done)
@@ -510,20 +511,13 @@ def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame, generic: pd.Data
     return out
 
 
-def report_unit(workspace: str) -> str:
-    """The unit the benchmark report of a collection prints lengths in: its template's (`TemplateProfile`)."""
-    from bliss_core.template_profile import profile_of
-
-    return profile_of(workspace_template(Workspace.open(workspace))).report_unit
-
-
 def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm], source: str,
                  heat: dict | None, diversity: dict | None) -> Path:
     """report.md and the figures and tables that come from the arms' tables. Lengths are printed in the
-    collection's template's unit (`report_unit`: mm for heads); the Parquet tables keep centimetres."""
-    from bliss_core.report import in_unit, markdown_table, render_histograms, render_lines, unit_headers
+    collection's template's unit (`workspace_unit`: mm for heads); the Parquet tables keep centimetres."""
+    from bliss_core.report import in_unit, markdown_table, render_histograms, render_lines, unit_headers, workspace_unit
 
-    unit = report_unit(source)
+    unit = workspace_unit(Workspace.open(source))
     per_cm = UNIT_PER_CM[unit]
     body = unit == "cm"  # the paper's figures are for bodies (CAESAR), in cm
     done = _finished_arms(bench_dir, arms)

@@ -16,7 +16,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from bliss_core import tables
 from bliss_core.errors import WorkspaceError
 from bliss_core.plan import plan_round
-from bliss_core.report import render_histogram_png
+from bliss_core.report import UNIT_PER_CM, render_histogram_png, workspace_unit
 from bliss_core.workspace import Workspace
 from flows._runtime import artifact_key, cpu_count, latest_round, plain, png_data_url
 from tasks import evaluate_scan
@@ -50,16 +50,18 @@ def evaluate(workspace: str, round: int | None = None) -> dict:
         values = np.array([r[key] for r in ok], dtype=float)
         summary[f"mean_{key}"] = float(values.mean()) if len(values) else None
         summary[f"median_{key}"] = float(np.median(values)) if len(values) else None
+    unit = workspace_unit(ws)  # the summary keeps cm; a head's report shows mm
+    per_cm = UNIT_PER_CM[unit]
     lines = [f"# Evaluation of round {number} on {len(ok)} held-out scans", "",
              "| figure | PCA only (X0) | registration |", "|---|---|---|"]
     for label, metric in ROWS:
         for stat in ("mean", "median"):
             a, b = summary[f"{stat}_{metric}_pca_cm"], summary[f"{stat}_{metric}_cm"]
-            lines.append(f"| {stat} {label} (cm) | {a:.3f} | {b:.3f} |" if a is not None else
-                         f"| {stat} {label} (cm) | n/a | n/a |")
-    png = render_histogram_png({"PCA only": [r["v2v_centred_pca_cm"] for r in ok],
-                                "registration": [r["v2v_centred_cm"] for r in ok]},
-                               xlabel="v2v, centred (cm)", title=f"round {number}: held-out v2v error")
+            lines.append(f"| {stat} {label} ({unit}) | {per_cm * a:.3f} | {per_cm * b:.3f} |" if a is not None else
+                         f"| {stat} {label} ({unit}) | n/a | n/a |")
+    png = render_histogram_png({"PCA only": [per_cm * r["v2v_centred_pca_cm"] for r in ok],
+                                "registration": [per_cm * r["v2v_centred_cm"] for r in ok]},
+                               xlabel=f"v2v, centred ({unit})", title=f"round {number}: held-out v2v error")
     ws.reports_dir.mkdir(exist_ok=True)
     (ws.reports_dir / f"evaluation-round-{number:03d}.png").write_bytes(png)
     md = "\n".join(lines)
@@ -70,7 +72,7 @@ def evaluate(workspace: str, round: int | None = None) -> dict:
     create_table_artifact(table=[plain({k: r[k] for k in ("scan_id", *FIGURES)}) for r in ok],
                           key=artifact_key(ws, "evaluation", "scans"), description="per-scan evaluation")
     if summary["mean_v2v_centred_pca_cm"] is not None:
-        log.info(f"round {number}: held-out v2v (centred) {summary['mean_v2v_centred_pca_cm']:.2f} cm with PCA only, "
-                 f"{summary['mean_v2v_centred_cm']:.2f} cm registered; posed {summary['mean_posed_v2v_cm']:.2f} cm "
-                 f"(means over {len(ok)} scans)")
+        log.info(f"round {number}: held-out v2v (centred) {per_cm * summary['mean_v2v_centred_pca_cm']:.2f} {unit} "
+                 f"with PCA only, {per_cm * summary['mean_v2v_centred_cm']:.2f} {unit} registered; posed "
+                 f"{per_cm * summary['mean_posed_v2v_cm']:.2f} {unit} (means over {len(ok)} scans)")
     return plain(summary)

@@ -27,7 +27,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from bliss_core import tables
 from bliss_core.config import BlissConfig
 from bliss_core.errors import BlissError
-from bliss_core.report import write_round_report
+from bliss_core.report import UNIT_PER_CM, workspace_unit, write_round_report
 from bliss_core.round_clock import RoundClock
 from bliss_core.round_store import RoundPaths
 from bliss_core.workspace import Workspace, workspace_template
@@ -131,6 +131,8 @@ def _collect(futures) -> tuple[list, list[str]]:
 def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: dict):
     """The round's artifacts (figures table, rounds table, markdown summary with histograms) and its report."""
     body, images = write_round_report(ws, number, row, th, scores, model["model_version"])
+    unit = workspace_unit(ws)  # the rounds table keeps cm; a head's figures are shown in mm
+    length = lambda cm: None if cm is None else UNIT_PER_CM[unit] * cm  # noqa: E731
     figures = [
         ("R_PCA size (registrations in the shape space)", row["n_pca"]),
         ("components of the shape space (k)", row.get("k")),
@@ -142,11 +144,11 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: di
         ("spread of the scores, std (mm)", th["std_mm"]),
         ("threshold capped by the ceiling", th["capped"]),
         ("scans accepted into R_PCA", row["n_accepted"]),
-        ("held-out v2v (the paper's, centred), PCA only (cm)", row["v2v_centred_pca_cm"]),
-        ("held-out v2v (the paper's, centred), registration (cm)", row["v2v_centred_cm"]),
-        ("held-out posed v2v of the registration, scan frame (cm)", row["posed_v2v_cm"]),
-        ("held-out raw canonical v2v, PCA only (cm)", row["v2v_pca_cm"]),
-        ("held-out raw canonical v2v, registration (cm)", row["v2v_cm"]),
+        (f"held-out v2v (the paper's, centred), PCA only ({unit})", length(row["v2v_centred_pca_cm"])),
+        (f"held-out v2v (the paper's, centred), registration ({unit})", length(row["v2v_centred_cm"])),
+        (f"held-out posed v2v of the registration, scan frame ({unit})", length(row["posed_v2v_cm"])),
+        (f"held-out raw canonical v2v, PCA only ({unit})", length(row["v2v_pca_cm"])),
+        (f"held-out raw canonical v2v, registration ({unit})", length(row["v2v_cm"])),
         ("seconds: shape space", row["seconds_pca"]),
         ("seconds: deformation model (pairs + training)", row["seconds_deform"]),
         ("seconds: registering and scoring", row["seconds_register"]),

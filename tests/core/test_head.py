@@ -224,6 +224,8 @@ def test_a_tiny_head_round_registers_head_scans_in_head_topology(tiny_head_works
     header, line = capsys.readouterr().out.splitlines()[:2]
     mm = float(line.split()[header.split().index("v2v_centred_mm")])
     assert mm == pytest.approx(10 * row["v2v_centred_cm"], abs=0.01) and "v2v_centred_cm" not in header
+    report = (ws.reports_dir / "round-001.md").read_text()  # and so does the round's report
+    assert f"PCA only {10 * row['v2v_centred_pca_cm']:.2f} mm" in report and " cm" not in report
     candidates = tables.read_table(ws.table_path("candidates"), tables.CANDIDATES)
     assert len(candidates) == 6 and all(len(v) == 3 * head_template.n_verts for v in candidates["verts"])
     evaluations = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)

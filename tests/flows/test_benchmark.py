@@ -161,12 +161,11 @@ def test_bad_requests_are_refused(benchmarked):
 def test_report_unit_follows_the_template(tmp_path):
     """A head collection's report prints millimetres (its errors are a few mm), a body's centimetres; the tables
     keep centimetres, only the displayed copies change."""
-    from bliss_core.report import in_unit
+    from bliss_core.report import in_unit, workspace_unit
     from bliss_core.workspace import Workspace
-    from flows.benchmark import report_unit
 
     body, head = Workspace.create(tmp_path / "body"), Workspace.create(tmp_path / "head", template="anny-head")
-    assert (report_unit(str(body.root)), report_unit(str(head.root))) == ("cm", "mm")
+    assert (workspace_unit(body), workspace_unit(head)) == ("cm", "mm")
     row = dict(method="PCA only", rounds=3, v2v_cm=0.37, vs_full=1.1, n_eval=30)
     shown = in_unit([row], "mm")[0]
     assert shown == dict(method="PCA only", rounds=3, v2v_cm=pytest.approx(3.7), vs_full=1.1, n_eval=30)

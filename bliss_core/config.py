@@ -168,7 +168,8 @@ class BlissConfig:
     def recorded(cls, data: Mapping[str, Any]) -> "BlissConfig":
         """The config a round recorded (round.json), read as the version that wrote it ran: without a `final_fit`
         entry, no final fit; without `final_fit.passes`, one pass; without `fit.max_shape_step`, no cap on g's
-        shape steps; without `fit.coarse_vertices`, g's coarse stage at every vertex."""
+        shape steps; without `fit.coarse_vertices`, g's coarse stage at every vertex; without
+        `fit.retry_chamfer_mm`, no second fit of a bad one."""
         data = dict(data)
         data.setdefault("final_fit", {"enabled": False})
         if isinstance(data["final_fit"], Mapping):
@@ -178,6 +179,7 @@ class BlissConfig:
             data["fit"] = dict(data["fit"])
             data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
             data["fit"].setdefault("coarse_vertices", None)  # nor a coarse stage at a subset of the vertices
+            data["fit"].setdefault("retry_chamfer_mm", None)  # nor a second fit of a bad one
         return cls.from_dict(data)
 
     @classmethod
@@ -228,6 +230,8 @@ class BlissConfig:
             del data["bliss_weight"]  # the plain PCA: as versions before the weights hashed it
         if data["fit"]["max_shape_step"] is None:
             del data["fit"]["max_shape_step"]  # likewise before the cap on g's shape steps
+        if data["fit"]["retry_chamfer_mm"] is None:
+            del data["fit"]["retry_chamfer_mm"]  # likewise before a bad fit was run again
         if data["fit"]["coarse_vertices"] is None:
             del data["fit"]["coarse_vertices"]  # and before the coarse stage used a subset of the vertices
         data["use_njf"] = data["deformer"] != "none"

@@ -43,6 +43,7 @@ class FitResult:
     seconds: float
     yaw_deg: float
     message: str = ""
+    attempts: int = 1  # 2 when the first fit's Chamfer was above `FitConfig.retry_chamfer_mm` and it was refitted
 
 
 def _check_scan(points) -> np.ndarray:
@@ -119,11 +120,26 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None,
                  index: ScanIndex | None = None) -> FitResult:
     """g(S): fit pose and whitened shape coefficients to scan points (P, 3) in the pipeline frame
     (metres, z up, on the floor z=0). `index` (a `ScanIndex` of the same points) may be passed to share its
-    KD-tree with later stages. Deterministic for the same inputs."""
+    KD-tree with later stages. Deterministic for the same inputs.
+
+    A fit whose Chamfer exceeds `retry_chamfer_mm` is run once more from other subsamples of the scan (seed + 1)
+    and the one with the lower Chamfer kept: a limb captured by the wrong body part in the coarse stage is a
+    local minimum that the subsample decides (docs/BENCHMARKS.md, *A fit that fails once*)."""
     t0 = time.perf_counter()
     cfg = config or model.config
     scan = _check_scan(points)
     index = index if index is not None else ScanIndex(scan)
+    result = _fit(model, scan, index, cfg)
+    if cfg.retry_chamfer_mm is not None and result.fit_chamfer_mm > cfg.retry_chamfer_mm:
+        again = _fit(model, scan, index, dataclasses.replace(cfg, seed=cfg.seed + 1))
+        if again.fit_chamfer_mm < result.fit_chamfer_mm:
+            result = again
+        result = dataclasses.replace(result, attempts=2)
+    return dataclasses.replace(result, seconds=time.perf_counter() - t0)
+
+
+def _fit(model: FitModel, scan: np.ndarray, index: ScanIndex, cfg: FitConfig) -> FitResult:
+    """One fit of the model to the scan (`project_scan`), from the subsamples that `cfg.seed` draws."""
     rng = np.random.default_rng(cfg.seed)
     coarse = scan[rng.choice(len(scan), min(cfg.coarse_points, len(scan)), replace=False)]
     fine = scan[rng.choice(len(scan), min(cfg.fine_points, len(scan)), replace=False)]
@@ -165,4 +181,4 @@ def project_scan(model: FitModel, points, config: FitConfig | None = None,
     return FitResult(betas=s.betas, pose=pose, translation=s.transl.copy(), x0=x0, posed=posed.verts,
                      fit_chamfer_mm=float(score.chamfer_mm),
                      iterations=n_facing + cfg.coarse_iterations + cfg.fine_iterations,
-                     converged=bool(ok), seconds=time.perf_counter() - t0, yaw_deg=yaw, message=message)
+                     converged=bool(ok), seconds=0.0, yaw_deg=yaw, message=message)

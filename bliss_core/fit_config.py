@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bliss_core.checks import is_number
 from bliss_core.errors import ConfigError
 
 __all__ = ["FitConfig"]
@@ -37,6 +38,8 @@ class FitConfig:
     damping: float = 1e-3  # initial Levenberg-Marquardt damping, relative to the diagonal
     tolerance: float = 0.05  # relative energy change in the last iteration that counts as converged
     max_fit_chamfer_mm: float = 25.0  # a fit whose Chamfer exceeds this is flagged as not converged
+    retry_chamfer_mm: float | None = 15.0  # a fit whose Chamfer exceeds this is run again from other subsamples
+    # (seed + 1) and the better kept (a typical body fits at 7-12 mm); None: never (as rounds recorded before it)
     seed: int = 0
 
     def __post_init__(self):
@@ -50,6 +53,9 @@ class FitConfig:
                                                      and self.coarse_vertices >= 1):
             raise ConfigError(f"fit config: coarse_vertices must be a positive integer or null (all), got "
                               f"{self.coarse_vertices!r}")
+        if self.retry_chamfer_mm is not None and not (is_number(self.retry_chamfer_mm) and self.retry_chamfer_mm > 0):
+            raise ConfigError(f"fit config: retry_chamfer_mm must be > 0 (mm) or null (never refit), got "
+                              f"{self.retry_chamfer_mm!r}")
         if self.max_shape_step is not None and not self.max_shape_step > 0:
             raise ConfigError(f"fit config: max_shape_step must be > 0 or null (no cap), got {self.max_shape_step}")
         if not (self.trust_radius[0] >= self.trust_radius[1] > 0):

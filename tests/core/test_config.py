@@ -25,7 +25,7 @@ class TestBlissConfig:
         {"chamfer_trim_fraction": 1.0}, {"rounds": 0}, {"max_workers": -2}, {"torch_threads": 0},
         {"task_runner": "ray"}, {"use_njf": "yes"}, {"deformer": "cpd"}, {"dask_address": ""}, {"njf": {"epochs": 0}},
         {"fit": {"fine_points": 0}}, {"fit": {"coarse_points": "many"}}, {"colour": "blue"}, {"njf": {"wdth": 3}},
-        {"k_max": 5}, {"k_max": 30.5}, {"bliss_weight": 0}, {"bliss_weight": 1.5}, {"bliss_weight": True},
+        {"k_max": 5}, {"k_max": 30.5}, {"fit": {"retry_chamfer_mm": 0}}, {"fit": {"retry_chamfer_mm": "high"}}, {"bliss_weight": 0}, {"bliss_weight": 1.5}, {"bliss_weight": True},
     ])
     def test_bad_values_raise_config_error_naming_the_setting(self, bad):
         with pytest.raises(ConfigError) as err:
@@ -63,7 +63,8 @@ class TestBlissConfig:
         its round.json) ran without it, and without the cap on g's shape steps: it keeps the digest it had; the
         default settings now include both, and g's coarse stage at a subset of the model's vertices."""
         old = {k: v for k, v in BlissConfig().to_dict().items() if k != "final_fit"}
-        old["fit"] = {k: v for k, v in old["fit"].items() if k not in ("max_shape_step", "coarse_vertices")}
+        old["fit"] = {k: v for k, v in old["fit"].items()
+                      if k not in ("max_shape_step", "coarse_vertices", "retry_chamfer_mm")}
         assert BlissConfig.recorded(old).digest() == "f688f7f2c375a4a0"
         assert BlissConfig.recorded(dict(old, deformer="none")).digest() == "a16ceb4d8c4ab4af"
         assert BlissConfig.recorded(dict(old, deformer="edge")).digest() == "46aed390207a5e34"
@@ -75,12 +76,18 @@ class TestBlissConfig:
         first["final_fit"] = {k: v for k, v in dict(first["final_fit"], alternations=3, offset_iterations=4,
                                                     solves_per_match=4).items()
                               if k not in ("passes", "restart_shape_prior")}
-        first["fit"] = {k: v for k, v in first["fit"].items() if k != "coarse_vertices"}
+        first["fit"] = {k: v for k, v in first["fit"].items() if k not in ("coarse_vertices", "retry_chamfer_mm")}
         assert BlissConfig.recorded(first).digest() == "ce9a0b1516733681"
         assert BlissConfig.recorded(first).fit.coarse_vertices is None
         assert BlissConfig.recorded(first).final_fit.passes == 1
-        assert BlissConfig().digest() == "a004a8bc9070ceb9"
-        assert BlissConfig(deformer="none").digest() == "0fbbf4cb179debdb"
+        # and a round recorded before g ran a bad fit again (no `retry_chamfer_mm` then) keeps the digest the
+        # default settings had until then
+        before_retry = BlissConfig().to_dict()
+        before_retry["fit"] = {k: v for k, v in before_retry["fit"].items() if k != "retry_chamfer_mm"}
+        assert BlissConfig.recorded(before_retry).digest() == "a004a8bc9070ceb9"
+        assert BlissConfig.recorded(before_retry).fit.retry_chamfer_mm is None
+        assert BlissConfig().digest() == "ce44ffd56f177416"
+        assert BlissConfig(deformer="none").digest() == "281422d6efae38a1"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

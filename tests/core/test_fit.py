@@ -105,6 +105,21 @@ def test_result_record_is_consistent(template, space, model):
     np.testing.assert_array_equal(again.pose, r.pose)
 
 
+def test_a_fit_above_the_retry_level_is_run_again_and_the_better_kept(template, space, model):
+    """A fit whose Chamfer is above `retry_chamfer_mm` is fitted once more from the subsamples of seed + 1 and the
+    fit with the lower Chamfer is the result (on the demo, scan-00112 in round 2: 18.0 -> 9.5 mm)."""
+    points, _, _, _ = in_space_scan(template, space, 5, STANDARD)
+    once = [project_scan(model, points, FitConfig(seed=seed, retry_chamfer_mm=None)) for seed in (0, 1)]
+    assert [f.attempts for f in once] == [1, 1] and once[0].fit_chamfer_mm != once[1].fit_chamfer_mm
+    refit = project_scan(model, points, FitConfig(retry_chamfer_mm=0.1))  # every fit is above 0.1 mm
+    best = min(once, key=lambda f: f.fit_chamfer_mm)
+    assert refit.attempts == 2 and refit.fit_chamfer_mm == best.fit_chamfer_mm
+    np.testing.assert_array_equal(refit.x0, best.x0)
+    default = project_scan(model, points)  # a good fit is well below the default level: fitted once
+    assert default.attempts == 1 and default.fit_chamfer_mm < FitConfig().retry_chamfer_mm
+    np.testing.assert_array_equal(default.x0, once[0].x0)
+
+
 def test_subtree_sums_match_the_subtree_matrix(model):
     """The one-pass sums over each bone's subtree equal the (G x G) product with in_subtree (a naive oracle)."""
     per_group = np.random.default_rng(0).normal(size=(len(model.bones), 7, 3))

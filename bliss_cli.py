@@ -777,6 +777,11 @@ def main(argv=None) -> int:
     except BlissError as exc:
         print(f"bliss: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if "flows._runtime" in sys.modules:  # a command that ran flows: let the temporary server record the
+            from flows._runtime import let_embedded_server_record  # last task runs before it stops
+
+            let_embedded_server_record()
 
 
 if __name__ == "__main__":

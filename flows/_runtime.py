@@ -7,7 +7,9 @@ import logging
 import math
 import os
 import re
+import sys
 import threading
+import time
 
 import numpy as np
 
@@ -67,6 +69,8 @@ EMBEDDED_SERVER_SETTINGS = {
     # database transaction per state event (its cost: docs/BENCHMARKS.md)
     "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_BATCH_SIZE": "100",
     "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_READ_BATCH_SIZE": "100",
+    # and flushes a partial batch after 1 s (Prefect's default 5 s): `let_embedded_server_record` waits for it
+    "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_FLUSH_INTERVAL": "1",
 }
 """Settings of Prefect's temporary local server: its services that serve only a UI, automations or outside
 subscribers (none of which the temporary server has) off, and task-run states recorded in batches. Flow and task
@@ -106,6 +110,33 @@ def yield_embedded_server_cpu() -> None:
             os.setpriority(os.PRIO_PROCESS, process.pid, EMBEDDED_SERVER_NICENESS)
     except OSError:  # not ours to change (or gone): leave it
         pass
+
+
+def let_embedded_server_record(timeout_s: float = 120.0) -> None:
+    """Before a process that ran flows on the temporary local server exits (which stops the server): wait until
+    its task-run recorder has written the task runs' last states, i.e. until the number of task runs in a final
+    state stays the same over two of its flush intervals (at most `timeout_s`). Stopped with events queued, the
+    recorder's last flush is cancelled: those task runs stay "Running" in the UI and a traceback ("Error flushing
+    N events") ends the output. Niced while the round ran (`yield_embedded_server_cpu`), the server may lag by
+    hundreds of events. A server of your own, or none started, is not waited for."""
+    if "prefect.server.api.server" not in sys.modules:
+        return  # no temporary server was started in this process
+    from prefect.client.orchestration import get_client
+    from prefect.server.api.server import SubprocessASGIServer
+    from prefect.settings import get_current_settings
+
+    process = SubprocessASGIServer().server_process
+    if process is None or process.poll() is not None:
+        return
+    interval = get_current_settings().server.services.task_run_recorder.flush_interval + 0.5
+    final = {"task_runs": {"state": {"type": {"any_": ["COMPLETED", "FAILED", "CRASHED", "CANCELLED"]}}}}
+    deadline, counts = time.monotonic() + timeout_s, []
+    with get_client(sync_client=True) as client:
+        while True:
+            counts.append(client.request("POST", "/task_runs/count", json=final).json())
+            if len(set(counts[-3:])) == 1 and len(counts) >= 3 or time.monotonic() > deadline:
+                return
+            time.sleep(interval)
 
 
 class _DropTaskCompletions(logging.Filter):

@@ -2,6 +2,10 @@
 
 import logging
 import os
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -108,3 +112,51 @@ def test_completed_task_runs_log_no_line_but_failures_and_task_messages_do(prefe
     assert not [m for m in task_lines if m[2].startswith("Finished in state Completed")]
     assert [m for m in task_lines if m[1] == logging.ERROR and m[2].startswith("Finished in state Failed")]
     assert sum(type(f).__name__ == "_DropTaskCompletions" for f in logging.getLogger("prefect.task_runs").filters) == 1
+
+
+EMBEDDED_RUN = """
+import sys, time
+from prefect import flow, task
+from prefect.task_runners import ThreadPoolTaskRunner
+from flows._runtime import configure_embedded_server, let_embedded_server_record, yield_embedded_server_cpu
+
+configure_embedded_server()
+
+@task
+def burn(x):  # 50 ms of CPU, like a (short) scan
+    t = time.process_time()
+    while time.process_time() - t < 0.05:
+        pass
+    return x
+
+@flow(task_runner=ThreadPoolTaskRunner(max_workers=4))
+def burns(n):
+    yield_embedded_server_cpu()  # as a round does
+    return len([f.result() for f in burn.map(range(n))])
+
+assert burns(300) == 300
+if sys.argv[1] == "wait":
+    let_embedded_server_record()
+"""
+
+
+def test_the_temporary_server_records_every_task_run_before_the_process_exits(tmp_path):
+    """A round's process keeps the CPU busy and the temporary server niced, so the server's task-run recorder lags
+    behind; a process that exits right after its flow stops the server with events queued (measured: 102 of
+    these 300 task runs recorded, and a traceback). `let_embedded_server_record`, which `bliss` calls on exit,
+    waits for it: all 300 task runs are in the database as completed and no flush error is printed."""
+    home = tmp_path / "prefect"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false",
+               PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="300", PYTHONPATH=str(Path(__file__).parents[2]))
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]  # the round's workers
+    try:
+        run = subprocess.run([sys.executable, "-c", EMBEDDED_RUN, "wait"], env=env, capture_output=True, text=True,
+                             timeout=600)
+    finally:
+        for hog in hogs:
+            hog.kill()
+    assert run.returncode == 0, run.stderr[-3000:]
+    with sqlite3.connect(home / "prefect.db") as db:
+        states = dict(db.execute("select state_type, count(*) from task_run group by state_type").fetchall())
+    assert states == {"COMPLETED": 300} and "Error flushing" not in run.stderr

@@ -281,7 +281,8 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
     images = []
     if len(evals):
         png = render_histogram_png({"PCA only": per_cm * evals["v2v_centred_pca_cm"],
-                                    registered: per_cm * evals["v2v_centred_cm"]}, xlabel=f"v2v, centred ({unit})", title=f"round {number}: held-out v2v error")
+                                    registered: per_cm * evals["v2v_centred_cm"]},
+                                   xlabel=f"v2v, centred ({unit})", title=f"round {number}: held-out v2v error")
         (ws.reports_dir / f"round-{number:03d}-v2v.png").write_bytes(png)
         images.append(("held-out v2v", png))
     png = render_histogram_png({"candidates": [s["chamfer_mm"] for s in scores]}, xlabel="Chamfer to the scan (mm)",

@@ -134,7 +134,7 @@ def let_embedded_server_record(timeout_s: float = 120.0) -> None:
     with get_client(sync_client=True) as client:
         while True:
             counts.append(client.request("POST", "/task_runs/count", json=final).json())
-            if len(set(counts[-3:])) == 1 and len(counts) >= 3 or time.monotonic() > deadline:
+            if (len(counts) >= 3 and len(set(counts[-3:])) == 1) or time.monotonic() > deadline:
                 return
             time.sleep(interval)
 

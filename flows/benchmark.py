@@ -4,7 +4,9 @@ Arms, each a workspace of its own under WORKSPACE/reports/benchmark/arms/<arm> (
 copied; tables copied and, for some arms, re-split), run through the ordinary `bootstrap` / `round` flows, so
 each resumes where it stopped; a finished arm (arm.json complete, same settings) is skipped:
 
-- pca_njf: BLiSS PCA + NJF; pca_only: BLiSS PCA only (deformer "none");
+- pca_njf: BLiSS PCA + NJF (Table 2's "PCA only" row is X0 of this arm's space, as in the paper, which evaluates
+  "only the learned PCA space" of BLiSS); pca_only: the loop without a deformer (deformer "none", an ablation the
+  paper does not run: its registrations are X0 after the final fit);
 - pca_njf_k_grows: BLiSS PCA + NJF with a space that grows with R_PCA (`BlissConfig.k_max`), BLiSS's own
   registrations at weight 0.1 in it (`BlissConfig.bliss_weight`); beyond the paper;
 - baseline_displacement / baseline_edge: the loop with the non-rigid baselines in place of NJF (BASELINE 1 / 2);
@@ -96,7 +98,8 @@ ARM_TITLES = {
     "full_annotation": "FULL ANNOTATION (PCA + NJF on all but the eval set)",
     "baseline_displacement": "BASELINE 1 (small-displacement non-rigid)",
     "baseline_edge": "BASELINE 2 (edge-preserving non-rigid)",
-    "pca_only": "BLiSS PCA only",
+    "pca_only": "BLiSS without a deformer (X0; the loop registers with X0 + final fit)",
+    "pca_njf_x0": "BLiSS PCA only (X0 of the PCA + NJF arm's space, the paper's PCA only)",
     "pca_njf": "BLiSS PCA + NJF",
     "pca_njf_k_grows": "BLiSS PCA + NJF, k growing with R_PCA (k_max 60, BLiSS's registrations at weight 0.1)",
 }
@@ -112,7 +115,7 @@ class Arm:
 
     @property
     def uses_x0(self) -> bool:
-        """The arm's registration is X0 (PCA only)."""
+        """The arm runs without a deformer: Table 2 scores it on X0."""
         return self.overrides.get("deformer") == "none"
 
 
@@ -263,20 +266,26 @@ def _arm_tables(bench_dir: Path, arms: list[Arm]) -> tuple[pd.DataFrame, pd.Data
 
 
 def table2_rows(arms: list[Arm], rounds: pd.DataFrame, evals: pd.DataFrame) -> list[dict]:
-    """Table 2 analogue: each arm's last round on R_EVAL (X0 for PCA only, X' otherwise), with set sizes."""
-    out = []
+    """Table 2 analogue: each arm's last round on R_EVAL (X0 for the arm without a deformer, the registration
+    otherwise), with set sizes; after the PCA + NJF arm, the paper's PCA only row: X0 of that arm's space."""
+    rows = []  # (arm, row name, scored on X0)
     for a in arms:
+        rows.append((a, a.name, a.uses_x0))
+        if a.name == "pca_njf":
+            rows.append((a, "pca_njf_x0", True))  # the paper's PCA only: X0 of BLiSS's own space
+    out = []
+    for a, row_name, x0 in rows:
         r = rounds[rounds["arm"] == a.name].sort_values("round")
         if r.empty:
             continue
         last = int(r["round"].iloc[-1])
         e = evals[(evals["arm"] == a.name) & (evals["round"] == last)]
-        suffix = "_pca_cm" if a.uses_x0 else "_cm"  # PCA only: X0; otherwise the registration
+        suffix = "_pca_cm" if x0 else "_cm"  # X0, or the registration
         first = evals[(evals["arm"] == a.name) & (evals["round"] == int(r["round"].iloc[0]))]
         mean = lambda df, metric: float(df[metric + suffix].mean()) if len(df) else math.nan  # noqa: E731
-        out.append(dict(arm=a.name, method=ARM_TITLES.get(a.name, f"BLiSS PCA + NJF from {round(100 * a.fraction)} %"),
-                        rounds=last, n_pca_start=int(r["n_pca"].iloc[0]), n_pca_final=int(r["n_pca"].iloc[-1]
-                                                                                          + r["n_accepted"].iloc[-1]),
+        method = ARM_TITLES.get(row_name, f"BLiSS PCA + NJF from {round(100 * a.fraction)} %")
+        out.append(dict(arm=row_name, method=method, rounds=last, n_pca_start=int(r["n_pca"].iloc[0]),
+                        n_pca_final=int(r["n_pca"].iloc[-1] + r["n_accepted"].iloc[-1]),
                         n_deform=int(r["n_deform"].iloc[0]), n_eval=int(len(e)), n_u=int(r["n_pending"].iloc[0]),
                         v2v_cm=mean(e, "v2v_centred"),
                         v2v_median_cm=float(e["v2v_centred" + suffix].median()) if len(e) else math.nan,
@@ -490,11 +499,15 @@ def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame, generic: pd.Data
     for name in ("baseline_displacement", "baseline_edge"):
         r = _ratio(t2.get(name, {}).get("v2v_cm", math.nan), bliss)
         add(f"{ARM_TITLES[name]} at least 2x worse than BLiSS (v2v ratio >= 2)", r, r >= 2 if math.isfinite(r) else None)
-    po = UNIT_PER_CM[unit] * rounds[rounds["arm"] == "pca_only"].sort_values("round")["v2v_centred_pca_cm"].to_numpy()
+    def x0_per_round(arm):
+        return UNIT_PER_CM[unit] * rounds[rounds["arm"] == arm].sort_values("round")["v2v_centred_pca_cm"].to_numpy()
+
+    po = x0_per_round("pca_njf")  # the paper's PCA only: X0 of BLiSS's space, round by round (its Figure 3)
     improving = len(po) >= 2 and bool(np.all(np.diff(po) < 0))
-    add(f"PCA only improving round over round (eval v2v per round, {unit})",
-        " -> ".join(f"{v:.3f}" for v in po) or "n/a",
-        improving if len(po) >= 2 else None)
+    loop = x0_per_round("pca_only")
+    add(f"PCA only (X0 of the PCA + NJF arm's space) improving round over round (eval v2v per round, {unit})",
+        " -> ".join(f"{v:.3f}" for v in po) or "n/a", improving if len(po) >= 2 else None,
+        "the arm without a deformer: " + (" -> ".join(f"{v:.3f}" for v in loop) if len(loop) else "not run"))
     if len(peer):
         r = _ratio(float(peer["peer_v2v_centred_cm"].mean()), float(peer["bliss_v2v_centred_cm"].mean()))
         add("BLiSS ahead of trimesh nricp_amberg in v2v (peer / BLiSS > 1)", r, r > 1 if math.isfinite(r) else None)
@@ -549,8 +562,9 @@ def write_report(bench_dir: Path, scale_name: str, scale: Scale, arms: list[Arm]
         r["vs_full"] = _ratio(r["v2v_cm"], full)
     md += [f"## Table 2 analogue: v2v and v2p ({unit}) on R_EVAL", "",
            "Last round of each arm; v2v is the paper's (centred canonical), beside the raw canonical v2v and the "
-           "posed v2v in the scan's frame. PCA only is scored on X0, the others on the registration (the deformer's "
-           "X' after the final fit). "
+           "posed v2v in the scan's frame. PCA only (the paper's: X0 of the PCA + NJF arm's space) and the arm "
+           "without a deformer are scored on X0, the others on the registration (the deformer's X' after the final "
+           "fit). "
            "|R_PCA| at the start and after the last round's acceptances. Arms run different numbers of rounds "
            "(see the scale), so the last column compares every arm after its first round.", "",
            markdown_table(in_unit(t2, unit),

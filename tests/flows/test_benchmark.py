@@ -170,3 +170,30 @@ def test_report_unit_follows_the_template(tmp_path):
     shown = in_unit([row], "mm")[0]
     assert shown == dict(method="PCA only", rounds=3, v2v_cm=pytest.approx(3.7), vs_full=1.1, n_eval=30)
     assert row["v2v_cm"] == 0.37 and in_unit([row], "cm") == [row]
+
+
+def test_table2s_pca_only_is_x0_of_the_pca_njf_arms_space_as_in_the_paper():
+    """The paper's "BLiSS (PCA only)" evaluates only the learned PCA space of BLiSS (PCA + NJF): its row is X0 of
+    that arm's last round, and the PCA only target follows that arm's X0 round by round; the arm without a
+    deformer keeps its own row (scored on X0) and is named for what it is."""
+    from flows.benchmark import ARM_TITLES, Arm, table2_rows, targets
+
+    arms = [Arm("pca_njf", "as_is", {}, 2), Arm("pca_only", "as_is", {"deformer": "none"}, 2)]
+    rounds = pd.DataFrame([dict(arm=a, round=n, n_pca=20 * n, n_deform=20, n_pending=100, n_accepted=5,
+                                v2v_centred_pca_cm=x0) for a, n, x0 in
+                           [("pca_njf", 1, 1.9), ("pca_njf", 2, 1.8), ("pca_only", 1, 1.9), ("pca_only", 2, 1.95)]])
+    evals = pd.DataFrame([dict(arm=a, round=n, scan_id=f"s{i}", v2v_centred_pca_cm=x0 + 0.1 * i,
+                               v2v_centred_cm=reg + 0.1 * i, v2v_pca_cm=2.0, v2v_cm=1.9, posed_v2v_pca_cm=1.4,
+                               posed_v2v_cm=1.1, v2p_pca_cm=0.6, v2p_cm=0.5)
+                          for a, n, x0, reg in [("pca_njf", 1, 1.9, 1.6), ("pca_njf", 2, 1.8, 1.5),
+                                                ("pca_only", 1, 1.9, 1.7), ("pca_only", 2, 1.95, 1.75)]
+                          for i in range(3)])
+    rows = {r["arm"]: r for r in table2_rows(arms, rounds, evals)}
+    assert list(rows) == ["pca_njf", "pca_njf_x0", "pca_only"]
+    assert rows["pca_njf"]["v2v_cm"] == pytest.approx(1.6)  # the registration, last round
+    assert rows["pca_njf_x0"]["v2v_cm"] == pytest.approx(1.9)  # X0 of the same round
+    assert rows["pca_only"]["v2v_cm"] == pytest.approx(2.05)  # the loop without a deformer, on X0
+    assert "paper's PCA only" in rows["pca_njf_x0"]["method"] and "without a deformer" in ARM_TITLES["pca_only"]
+    improving = next(t for t in targets(rows, rounds, pd.DataFrame()) if "improving" in t["target"])
+    assert improving["met"] is True and improving["measured"] == "1.900 -> 1.800"
+    assert "1.900 -> 1.950" in improving["note"]  # the other arm's X0, shown beside

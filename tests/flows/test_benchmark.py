@@ -55,7 +55,9 @@ def test_every_arm_runs_and_the_report_has_its_sections(benchmarked):
 def test_table2_has_every_method_with_set_sizes_and_finite_errors(benchmarked):
     ws, _ = benchmarked
     t2 = pd.read_parquet(ws / "reports" / "benchmark" / "table2.parquet").set_index("arm")
-    assert set(t2.index) == set(ARMS)
+    assert set(t2.index) == set(ARMS) | {"pca_njf_x0"}  # and the paper's PCA only: X0 of the pca_njf arm's space
+    same_round = ["rounds", "n_pca_start", "n_eval"]
+    assert t2.loc["pca_njf_x0", same_round].tolist() == t2.loc["pca_njf", same_round].tolist()
     assert (t2["n_eval"] == 4).all()  # the tiny preset's eval split, for every arm
     assert t2.loc["pca_njf", "n_pca_start"] == 12 and t2.loc["pca_njf", "n_deform"] == 4
     assert t2.loc["pca_njf", "n_u"] == 6

@@ -499,6 +499,7 @@ def targets(t2: dict, rounds: pd.DataFrame, peer: pd.DataFrame, generic: pd.Data
     for name in ("baseline_displacement", "baseline_edge"):
         r = _ratio(t2.get(name, {}).get("v2v_cm", math.nan), bliss)
         add(f"{ARM_TITLES[name]} at least 2x worse than BLiSS (v2v ratio >= 2)", r, r >= 2 if math.isfinite(r) else None)
+
     def x0_per_round(arm):
         return UNIT_PER_CM[unit] * rounds[rounds["arm"] == arm].sort_values("round")["v2v_centred_pca_cm"].to_numpy()
 

@@ -115,7 +115,7 @@ def test_completed_task_runs_log_no_line_but_failures_and_task_messages_do(prefe
 
 
 EMBEDDED_RUN = """
-import sys, time
+import time
 from prefect import flow, task
 from prefect.task_runners import ThreadPoolTaskRunner
 from flows._runtime import configure_embedded_server, let_embedded_server_record, yield_embedded_server_cpu
@@ -135,23 +135,23 @@ def burns(n):
     return len([f.result() for f in burn.map(range(n))])
 
 assert burns(300) == 300
-if sys.argv[1] == "wait":
-    let_embedded_server_record()
+let_embedded_server_record()
 """
 
 
 def test_the_temporary_server_records_every_task_run_before_the_process_exits(tmp_path):
     """A round's process keeps the CPU busy and the temporary server niced, so the server's task-run recorder lags
-    behind; a process that exits right after its flow stops the server with events queued (measured: 102 of
-    these 300 task runs recorded, and a traceback). `let_embedded_server_record`, which `bliss` calls on exit,
-    waits for it: all 300 task runs are in the database as completed and no flush error is printed."""
+    behind; a process that exits right after its flow stops the server with events queued (measured without
+    the wait, at Prefect's 5 s flush interval: 102 of these 300 task runs recorded, and a traceback).
+    `let_embedded_server_record`, which `bliss` calls on exit, waits for it: all 300 task runs are in the
+    database as completed and no flush error is printed."""
     home = tmp_path / "prefect"
     env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
     env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false",
                PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="300", PYTHONPATH=str(Path(__file__).parents[2]))
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]  # the round's workers
     try:
-        run = subprocess.run([sys.executable, "-c", EMBEDDED_RUN, "wait"], env=env, capture_output=True, text=True,
+        run = subprocess.run([sys.executable, "-c", EMBEDDED_RUN], env=env, capture_output=True, text=True,
                              timeout=600)
     finally:
         for hog in hogs:

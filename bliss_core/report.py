@@ -210,6 +210,11 @@ def _cell(v) -> str:
     return str(v)
 
 
+def length_in(cm, unit: str):
+    """A length in centimetres in `unit` (None and NaN stay what they are)."""
+    return None if cm is None else UNIT_PER_CM[unit] * cm
+
+
 def in_unit(rows: Sequence[Mapping], unit: str) -> list[dict]:
     """Copies of table rows for display, their centimetre columns (`*_cm`, names kept) in `unit`."""
     f = UNIT_PER_CM[unit]
@@ -275,7 +280,7 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
     registered = f"PCA + {round_config(ws, number).deformer} + final fit"
     unit = workspace_unit(ws)  # a head's errors are a few mm
     per_cm = UNIT_PER_CM[unit]
-    length = lambda key: _fmt(None if _missing(row[key]) else per_cm * row[key], unit)  # noqa: E731
+    length = lambda key: _fmt(length_in(row[key], unit), unit)  # noqa: E731
     evals = tables.read_table(ws.table_path("evaluations"), tables.EVALUATIONS)
     evals = evals[(evals["round"] == number) & (evals["model_version"] == model_version)]
     images = []

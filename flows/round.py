@@ -27,7 +27,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from bliss_core import tables
 from bliss_core.config import BlissConfig
 from bliss_core.errors import BlissError
-from bliss_core.report import UNIT_PER_CM, workspace_unit, write_round_report
+from bliss_core.report import length_in, workspace_unit, write_round_report
 from bliss_core.round_clock import RoundClock
 from bliss_core.round_store import RoundPaths
 from bliss_core.workspace import Workspace, workspace_template
@@ -132,7 +132,7 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: di
     """The round's artifacts (figures table, rounds table, markdown summary with histograms) and its report."""
     body, images = write_round_report(ws, number, row, th, scores, model["model_version"])
     unit = workspace_unit(ws)  # the rounds table keeps cm; a head's figures are shown in mm
-    length = lambda cm: None if cm is None else UNIT_PER_CM[unit] * cm  # noqa: E731
+    length = lambda cm: length_in(cm, unit)  # noqa: E731
     figures = [
         ("R_PCA size (registrations in the shape space)", row["n_pca"]),
         ("components of the shape space (k)", row.get("k")),

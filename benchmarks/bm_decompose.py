@@ -2,13 +2,14 @@
 
     .venv/bin/python -m benchmarks.bm_decompose [--workspace data/demo] [--scans N] [--split eval] [--no-oracles]
                                                 [--final-from g,f] [--final NAME=VALUE ...] [--fit NAME=VALUE ...]
-                                                [--k K] [--pca-truths N] [--no-f] [--json OUT]
+                                                [--k K] [--pca-truths N] [--no-f] [--f-loo-pca] [--json OUT]
 
 Round 1 conditions: the shape space is a PCA (k = 11) of the `registered_pca` manual registrations, f (pose
 correction + network) is trained on the `registered_deform` pairs from g(S) exactly as a round does (cached
 under data/benchmarks/decompose/, keyed by its inputs), and the `eval` scans are registered. `--k` and
 `--pca-truths N` (a space of N truths: the registered_pca ones, then unregistered ones) measure larger spaces;
-`--no-f` skips f (and its training). The template and g's and f's settings are the workspace's template's
+`--no-f` skips f (and its training); `--f-loo-pca` trains f on the registered_pca scans too (each one's X0 from
+a space of the others). The template and g's and f's settings are the workspace's template's
 (`--workspace` a head collection: anny-head), and so are the final fit's, which runs even where the template
 turns it off. Per stage:
 
@@ -55,8 +56,10 @@ from bliss_core.workspace import Workspace, load_scan, workspace_template  # noq
 STAGES = ("floor", "g", "f", "final(g)", "final(f)", "pose | true shape", "pose | floor shape")
 
 
-def train_f(ws, system, fit_model, cfg, cache_dir: Path):
-    """The round's f from the registered_deform pairs (as a round's retrain_deformer), cached by its inputs."""
+def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None):
+    """The round's f from the registered_deform pairs (as a round's retrain_deformer), cached by its inputs;
+    loo_pca (ids, shapes): also a pair from each of these manual registrations, X0 fitted with the space of
+    the others (leave-one-out)."""
     import pandas as pd
     import torch
 
@@ -69,7 +72,10 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path):
     regs = pd.read_parquet(ws.table_path("registrations"))
     manual = regs[regs.source == "manual"].set_index("scan_id")
     ids = sorted(scans[(scans.split == "registered_deform") & (scans.status == "ok")].scan_id)
-    key = hashlib.sha256(json.dumps([fit_model.space.version, cfg.digest(), ids]).encode()).hexdigest()[:16]
+    code = [hashlib.sha256((PROJECT / "bliss_core" / f"{m}.py").read_bytes()).hexdigest()
+            for m in ("njf", "njf_inputs", "njf_network", "pose_correction")]  # f's code changes the model too
+    key = hashlib.sha256(json.dumps([fit_model.space.version, cfg.digest(), ids, code]
+                                    + ([list(loo_pca[0])] if loo_pca else [])).encode()).hexdigest()[:16]
     path = cache_dir / f"njf-{key}.safetensors"
     if path.is_file():
         return njf_checkpoint.load_checkpoint(path, system), f"cached {path.name}"
@@ -79,6 +85,16 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path):
         if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
             target = tables.list_to_verts(manual.loc[scan_id, "verts"])
             samples.append(prepare_sample(system, x0, canonical, target, pose=fit.pose, config=cfg.njf))
+    if loo_pca:
+        from bliss_core.fit import FitModel
+        from bliss_core.shape_space import fit_shape_space
+        pca_ids, shapes = loo_pca
+        for i, scan_id in enumerate(pca_ids):
+            others = np.delete(shapes, i, axis=0)
+            loo_model = FitModel(fit_model.template, fit_shape_space(others, k=fit_model.space.n_components), cfg.fit)
+            x0, canonical, fit = deform_pair(loo_model, load_scan(ws, scan_id).points)
+            if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
+                samples.append(prepare_sample(system, x0, canonical, shapes[i], pose=fit.pose, config=cfg.njf))
     torch.set_num_threads(1)
     model, _ = njf.train_njf(system, samples, cfg.njf, progress=False)
     njf_checkpoint.save_checkpoint(model, model.config, path)
@@ -112,6 +128,8 @@ def main() -> None:
     p.add_argument("--pca-truths", type=int, help="build the space from this many non-eval truths (registered_pca "
                    "first, then unregistered ones) instead of the registered_pca registrations")
     p.add_argument("--no-f", action="store_true", help="skip f (no training); the final fit runs after g")
+    p.add_argument("--f-loo-pca", action="store_true", help="also train f on the registered_pca registrations, "
+                   "each with X0 from the space of the others")
     p.add_argument("--json", type=Path, help="also write the per-scan figures here")
     args = p.parse_args()
     import torch
@@ -153,7 +171,8 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, deformer="none")
         njf_model, how = None, "skipped (--no-f)"
     else:
-        njf_model, how = train_f(ws, system, fit_model, cfg, cache)
+        njf_model, how = train_f(ws, system, fit_model, cfg, cache,
+                                 (pca_ids, shapes) if args.f_loo_pca else None)
     # g and f as a round runs them; the final fit is run here, from either
     round_model = RoundModel(template, fit_model, NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None),
                              None, cfg, "bm_decompose")

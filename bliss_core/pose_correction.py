@@ -1,6 +1,7 @@
 """The pose correction of f: a ridge regression from the fitted pose's joint rotations (root excluded) to the
-per-vertex residual X - X0, in closed form, its ridge weight picked by exact leave-one-out error (none when no
-weight beats a zero correction). See `bliss_core.njf`'s module doc for its role.
+per-vertex residual X - X0, in closed form, in two parts (the residual's shape and its mean), each with its ridge
+weight picked by exact leave-one-out error and kept only where an outer leave-one-out of that choice beats a
+zero correction. See `bliss_core.njf`'s module doc for its role.
 
 Dimension letters: N pairs, D pose features, V vertices, R rank of the solution.
 """
@@ -29,10 +30,11 @@ RIDGE_WEIGHTS = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1e3, 1e4, 1e5)
 class PoseCorrection:
     """C(f) = (((f - mean) / scale) @ basis.T) @ coefficients + bias, reshaped to (V, 3), metres; f the (D,)
     pose features. scale is inf for features that were constant on the pairs (no weight). basis (R, D) and
-    coefficients (R, 3V) are the ridge solution in the pairs' principal directions (R <= number of pairs).
-    ridge_weight None: no weight beat a zero correction (R = 0, bias 0). loo_rmse_m / zero_rmse_m: RMS
-    per-vertex error over the pairs of X0 + the leave-one-out correction / of X0. loo (N, V, 3): each pair's
-    leave-one-out correction (or None)."""
+    coefficients (R, 3V) are the ridge solution in the pairs' principal directions (R <= number of pairs), the
+    sum of two parts (`fit_pose_correction`): the residual's shape and its mean. ridge_weight /
+    translation_ridge_weight: each part's weight, None where that part is zero (both None: R = 0, bias 0).
+    loo_rmse_m / zero_rmse_m: RMS per-vertex error over the pairs of X0 + the leave-one-out correction / of X0.
+    loo (N, V, 3): each pair's leave-one-out correction (or None)."""
 
     mean: np.ndarray
     scale: np.ndarray
@@ -40,6 +42,7 @@ class PoseCorrection:
     coefficients: np.ndarray
     bias: np.ndarray
     ridge_weight: float | None = None
+    translation_ridge_weight: float | None = None
     loo_rmse_m: float = math.nan
     zero_rmse_m: float = math.nan
     loo: np.ndarray | None = None
@@ -50,44 +53,106 @@ class PoseCorrection:
                    np.zeros((rank, 3 * n_verts)), np.zeros(3 * n_verts if n_features else 0))
 
 
+@dataclass(frozen=True)
+class _Ridge:
+    """Ridge regressions of several targets on one standardized, centred design, in its principal directions."""
+
+    mean: np.ndarray
+    scale: np.ndarray
+    U: np.ndarray
+    sv: np.ndarray
+    Vt: np.ndarray
+
+    @classmethod
+    def of(cls, F: np.ndarray) -> "_Ridge":
+        mean, std = F.mean(0), F.std(0)
+        varies = std > 1e-9
+        A = np.where(varies, (F - mean) / np.where(varies, std, 1.0), 0.0)  # (N, D), centred
+        U, sv, Vt = np.linalg.svd(A, full_matrices=False)
+        keep = sv > 1e-9 * max(sv.max(initial=0.0), 1.0)
+        return cls(mean, np.where(varies, std, np.inf), U[:, keep], sv[keep], Vt[keep])
+
+    def select(self, Y: np.ndarray, ridge_weights) -> tuple[float | None, np.ndarray]:
+        """(the weight with the lowest exact leave-one-out MSE, if it beats zero, else None; the (N, M)
+        leave-one-out residuals with that weight, Y itself for None) for targets Y (N, M), intercept
+        unpenalized (hat-matrix shortcut)."""
+        n = len(Y)
+        Yc = Y - Y.mean(0)
+        UtY = self.U.T @ Yc
+        best = (float((Y ** 2).sum(1).mean()), None, Y)
+        for lam in ridge_weights:
+            shrink = self.sv ** 2 / (self.sv ** 2 + lam)
+            hat_diag = (self.U ** 2) @ shrink + 1.0 / n  # diagonal of the hat matrix, intercept included
+            loo_residual = (Yc - self.U @ (shrink[:, None] * UtY)) / (1.0 - hat_diag)[:, None]
+            mse = float((loo_residual ** 2).sum(1).mean())
+            if mse < best[0]:
+                best = (mse, float(lam), loo_residual)
+        return best[1], best[2]
+
+    def coefficients(self, Y: np.ndarray, lam: float) -> np.ndarray:
+        """(R, M): the solution for targets Y (N, M) with weight lam (intercept: Y's mean)."""
+        return (self.sv / (self.sv ** 2 + lam))[:, None] * (self.U.T @ (Y - Y.mean(0)))
+
+    def predict(self, coefficients: np.ndarray, F: np.ndarray) -> np.ndarray:
+        z = np.where(np.isfinite(self.scale), (F - self.mean) / np.where(np.isfinite(self.scale), self.scale, 1), 0)
+        return (z @ self.Vt.T) @ coefficients
+
+
+def _nested_mse(F: np.ndarray, Y: np.ndarray, ridge_weights) -> float:
+    """MSE of the whole procedure (standardize, choose the weight by leave-one-out, fit) on each pair when it
+    is fitted without that pair (outer leave-one-out): the choice of the weight is part of what is measured."""
+    errors = []
+    for i in range(len(Y)):
+        rest = np.arange(len(Y)) != i
+        ridge = _Ridge.of(F[rest])
+        lam, _ = ridge.select(Y[rest], ridge_weights)
+        predicted = 0.0 if lam is None else (ridge.predict(ridge.coefficients(Y[rest], lam), F[i:i + 1])[0]
+                                             + Y[rest].mean(0))
+        errors.append(float(((Y[i] - predicted) ** 2).sum()))
+    return float(np.mean(errors))
+
+
 def fit_pose_correction(features, residuals, ridge_weights=RIDGE_WEIGHTS) -> PoseCorrection:
-    """Ridge regression of residuals (N, V, 3) (X - X0) on pose features (N, D), with an unpenalized intercept;
-    the weight of `ridge_weights` with the lowest exact leave-one-out error (hat-matrix shortcut) is kept if it
-    beats a zero correction, else the correction is zero. Fewer than 3 pairs: zero."""
+    """Ridge regression of residuals (N, V, 3) (X - X0) on pose features (N, D), with an unpenalized intercept,
+    in two parts: the residual's shape (each pair's residual less its mean over the vertices: what the paper's
+    centred v2v sees) and its mean (the shift of the centroid: only the raw canonical v2v sees it; for a head it
+    is the neck's unobservable length, and with one weight for both it chose a weight that made the shape worse).
+    Each part gets the weight of `ridge_weights` with the lowest exact leave-one-out error (hat-matrix shortcut),
+    and is kept only if the whole procedure, the choice of the weight included, beats a zero correction under
+    an outer leave-one-out (the best of several weights on 20 pairs looks better than it is). Fewer than 3
+    pairs: zero."""
     F = np.asarray(features, dtype=np.float64)
     Y = np.asarray(residuals, dtype=np.float64)
     n, d = F.shape
     n_verts = Y.shape[1]
-    Y = Y.reshape(n, -1)
-    zero_mse = float((Y ** 2).sum(1).mean()) if n else 0.0
-    zero = dataclasses.replace(PoseCorrection.empty(d, 0, n_verts), loo_rmse_m=math.sqrt(zero_mse / n_verts),
-                               zero_rmse_m=math.sqrt(zero_mse / n_verts))
+    zero_rmse = math.sqrt(float((Y ** 2).sum((1, 2)).mean()) / n_verts) if n else 0.0
+    zero = dataclasses.replace(PoseCorrection.empty(d, 0, n_verts), loo_rmse_m=zero_rmse, zero_rmse_m=zero_rmse)
     if n < 3:
         return zero
-    mean, std = F.mean(0), F.std(0)
-    varies = std > 1e-9
-    scale = np.where(varies, std, np.inf)
-    A = np.where(varies, (F - mean) / np.where(varies, std, 1.0), 0.0)  # (N, D), centred
-    y_mean = Y.mean(0)
-    Yc = Y - y_mean
-    U, sv, Vt = np.linalg.svd(A, full_matrices=False)
-    keep = sv > 1e-9 * max(sv.max(initial=0.0), 1.0)
-    U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
-    UtY = U.T @ Yc  # (R, 3V)
-    best = (zero_mse, None, None)
-    for lam in ridge_weights:
-        shrink = sv ** 2 / (sv ** 2 + lam)
-        hat_diag = (U ** 2) @ shrink + 1.0 / n  # diagonal of the hat matrix, intercept included
-        loo_residual = (Yc - U @ (shrink[:, None] * UtY)) / (1.0 - hat_diag)[:, None]
-        mse = float((loo_residual ** 2).sum(1).mean())
-        if mse < best[0]:
-            best = (mse, lam, loo_residual)
-    if best[1] is None:
+    shift = Y.mean(axis=1)  # (N, 3)
+    parts = {"shape": (Y - shift[:, None, :]).reshape(n, -1), "translation": shift}
+    ridge = _Ridge.of(F)
+    weights, loo_residuals = {}, {}
+    for name, target in parts.items():
+        lam, loo_residual = ridge.select(target, ridge_weights)
+        if lam is not None and _nested_mse(F, target, ridge_weights) < float((target ** 2).sum(1).mean()):
+            weights[name], loo_residuals[name] = lam, loo_residual
+    if not weights:
         return zero
-    lam = best[1]
-    return PoseCorrection(mean, scale, Vt, (sv / (sv ** 2 + lam))[:, None] * UtY, y_mean, float(lam),
-                          math.sqrt(best[0] / n_verts), math.sqrt(zero_mse / n_verts),
-                          (Y - best[2]).reshape(n, n_verts, 3))
+    coefficients = np.zeros((len(ridge.sv), 3 * n_verts))
+    bias = np.zeros(3 * n_verts)
+    loo_residual = Y.copy()
+    if "shape" in weights:
+        coefficients += ridge.coefficients(parts["shape"], weights["shape"])
+        bias += parts["shape"].mean(0)
+        loo_residual += (loo_residuals["shape"] - parts["shape"]).reshape(n, n_verts, 3)
+    if "translation" in weights:
+        coefficients += np.tile(ridge.coefficients(shift, weights["translation"]), n_verts)
+        bias += np.tile(shift.mean(0), n_verts)
+        loo_residual += (loo_residuals["translation"] - shift)[:, None, :]
+    loo_rmse = math.sqrt(float((loo_residual ** 2).sum((1, 2)).mean()) / n_verts)
+    return PoseCorrection(ridge.mean, ridge.scale, ridge.Vt, coefficients, bias, weights.get("shape"),
+                          weights.get("translation"), loo_rmse, zero_rmse, loo=Y - loo_residual)
 
 
 def fit_correction_into(model, system, samples: list) -> tuple[list, dict]:
@@ -102,7 +167,9 @@ def fit_correction_into(model, system, samples: list) -> tuple[list, dict]:
     fit = fit_pose_correction(torch.stack([s.pose_features for s in samples]).numpy(),
                               torch.stack([s.residual for s in samples]).numpy())
     model.set_pose_correction(fit)
-    info = dict(correction_ridge_weight=fit.ridge_weight, correction_loo_rmse_cm=100 * fit.loo_rmse_m,
+    info = dict(correction_ridge_weight=fit.ridge_weight,
+                correction_translation_ridge_weight=fit.translation_ridge_weight,
+                correction_loo_rmse_cm=100 * fit.loo_rmse_m,
                 x0_rmse_cm=100 * fit.zero_rmse_m)
     if fit.loo is None:
         return samples, info

@@ -432,6 +432,27 @@ def test_pose_correction_is_zero_without_evidence():
     assert noise.loo_rmse_m == noise.zero_rmse_m
 
 
+def test_pose_correction_keeps_the_shape_it_can_predict_and_drops_a_shift_it_cannot():
+    # a head's case: the residual's shape follows the pose, its mean (the neck's unobservable length) is a large
+    # shift unrelated to it; one ridge weight for both would be chosen for the shift
+    rng = np.random.default_rng(3)
+    features = rng.standard_normal((20, 6))
+    true_w = 0.002 * rng.standard_normal((6, 12, 3))
+    true_w -= true_w.mean(axis=1, keepdims=True)  # a change of shape only
+    shape = np.einsum("nd,dvk->nvk", features, true_w)
+    shift = 0.02 * rng.standard_normal((20, 1, 3))
+    fit = pose_correction.fit_pose_correction(features, shape + shift + 1e-5 * rng.standard_normal((20, 12, 3)))
+    assert fit.ridge_weight is not None and fit.translation_ridge_weight is None
+    new = rng.standard_normal((50, 6))
+    z = (new - fit.mean) / fit.scale
+    predicted = ((z @ fit.basis.T) @ fit.coefficients + fit.bias).reshape(50, 12, 3)
+    expected = np.einsum("nd,dvk->nvk", new, true_w)
+    # the shape is recovered, and no shift beyond the pairs' mean one is added
+    centred = predicted - predicted.mean(axis=1, keepdims=True)
+    assert np.abs(centred - expected).mean() < 0.1 * np.abs(expected).mean()
+    assert np.abs(predicted.mean(axis=1) - shift.mean(axis=0)).max() < 0.1 * np.abs(shift).max()
+
+
 def posed_pairs(system: po.PoissonSystem, n: int, n_joints: int = 3):
     """n pairs (x0, scan, target, pose): the target is X0 scaled along x by 1 + 0.3 x (the second joint's
     first angle), a shape error that follows the pose."""

@@ -463,9 +463,9 @@ def cmd_benchmark(args) -> int:
         ["benchmark"] + ([name] if name else []) + [args.scale])
     if args.scale == "paper" and not args.report_only and not args.yes_paper:
         raise ConfigError("the paper scale runs for many hours (1,229 scans, 7 arms); pass --yes-paper to start it")
-    if not (root / "workspace.json").is_file():
-        from bliss_core.synth import synthesize_collection
+    from bliss_core.synth import synthesis_interrupted, synthesize_collection
 
+    if not (root / "workspace.json").is_file() or synthesis_interrupted(root):  # a new or unfinished collection
         template, _, _ = _template(_template_name(args, root))
         print(f"synthetic collection ({args.scale} preset, seed {args.seed}, template {template.name}) in {root}")
         synthesize_collection(root, template, args.scale, args.seed, progress=not args.quiet)

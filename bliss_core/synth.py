@@ -245,6 +245,17 @@ def load_truth(path: Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
+STAGING = ".synth-staging"
+"""A workspace's folder for scans being synthesized: there while `synthesize_collection` runs, and left behind
+when it was interrupted."""
+
+
+def synthesis_interrupted(root: Path) -> bool:
+    """Whether `synthesize_collection` was stopped before it finished in workspace `root` (run it again to
+    complete the collection)."""
+    return (Path(root) / STAGING).is_dir()
+
+
 def synthesize_collection(root: Path, template: Template, preset_name: str, seed: int, *, batch_size: int = 8,
                           progress: bool = True, log=print) -> dict:
     """Generate (or complete) a synthetic collection in workspace `root`; returns a summary.
@@ -271,7 +282,7 @@ def synthesize_collection(root: Path, template: Template, preset_name: str, seed
     scan_seconds = []
     if todo:
         generator = SynthGenerator(template, sizes, seed)
-        staging = ws.root / ".synth-staging"
+        staging = ws.root / STAGING
         staging.mkdir(exist_ok=True)
         bar = tqdm(total=len(todo), desc="scanning bodies", unit="scan", disable=not progress)
         for start in range(0, len(todo), batch_size):

@@ -10,7 +10,8 @@ from scipy.spatial import cKDTree
 
 from bliss_core import tables
 from bliss_core.errors import ConfigError
-from bliss_core.synth import PRESETS, SynthGenerator, load_truth, scan_id_of, synthesize_collection
+from bliss_core.synth import (PRESETS, SynthGenerator, load_truth, scan_id_of, synthesis_interrupted,
+                               synthesize_collection)
 from bliss_core.workspace import Workspace, load_scan
 
 
@@ -97,6 +98,29 @@ def test_an_interrupted_collection_resumes_and_keeps_what_was_written(tiny_works
             assert (ws.scans_dir / name).stat().st_mtime_ns == mtime  # untouched
     assert synthesize_collection(copy, template, "tiny", seed=7, progress=False, log=lambda *_: None)[
         "n_generated"] == 0
+
+
+def test_a_run_killed_mid_collection_is_known_as_unfinished_until_resumed(tiny_workspace, template, tmp_path,
+                                                                         monkeypatch):
+    from bliss_core import scan_io
+
+    assert not synthesis_interrupted(tiny_workspace[0])
+    write, calls = scan_io.write_point_cloud_ply, []
+
+    def crash_on_the_third_scan(*args, **kwargs):  # the process dies while writing a scan
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return write(*args, **kwargs)
+
+    monkeypatch.setattr(scan_io, "write_point_cloud_ply", crash_on_the_third_scan)
+    root = tmp_path / "ws"
+    with pytest.raises(KeyboardInterrupt):
+        synthesize_collection(root, template, "tiny", seed=7, progress=False, log=lambda *_: None)
+    assert (root / "workspace.json").is_file() and synthesis_interrupted(root)  # `bliss benchmark` resumes it
+    monkeypatch.setattr(scan_io, "write_point_cloud_ply", write)
+    summary = synthesize_collection(root, template, "tiny", seed=7, progress=False, log=lambda *_: None)
+    assert summary["n_generated"] == summary["n_scans"] - 2 and not synthesis_interrupted(root)
 
 
 def test_unknown_preset_is_a_clear_error(template, tmp_path):

@@ -2,16 +2,16 @@
 
     .venv/bin/python -m benchmarks.bm_decompose [--workspace data/demo] [--scans N] [--split eval] [--no-oracles]
                                                 [--final-from g,f] [--final NAME=VALUE ...] [--fit NAME=VALUE ...]
-                                                [--k K] [--pca-truths N] [--no-f] [--f-loo-pca] [--json OUT]
+                                                [--k K] [--pca-truths N] [--no-f] [--no-pca-pairs] [--json OUT]
 
 Round 1 conditions: the shape space is a PCA (k = 11) of the `registered_pca` manual registrations, f (pose
-correction + network) is trained on the `registered_deform` pairs from g(S) exactly as a round does (cached
-under data/benchmarks/decompose/, keyed by its inputs), and the `eval` scans are registered. `--k` and
-`--pca-truths N` (a space of N truths: the registered_pca ones, then unregistered ones) measure larger spaces;
-`--no-f` skips f (and its training); `--f-loo-pca` trains f on the registered_pca scans too (each one's X0 from
-a space of the others). The template and g's and f's settings are the workspace's template's
-(`--workspace` a head collection: anny-head), and so are the final fit's, which runs even where the template
-turns it off. Per stage:
+correction + network) is trained exactly as a round does, on the `registered_deform` pairs from g(S) and on the
+space's own scans, each one's X0 from a space of the others (`BlissConfig.pca_pairs`; `--no-pca-pairs`: the
+registered_deform pairs alone), cached under data/benchmarks/decompose/, keyed by its inputs; then the `eval`
+scans are registered. `--k` and `--pca-truths N` (a space of N truths: the registered_pca ones, then
+unregistered ones) measure larger spaces; `--no-f` skips f (and its training). The template and g's and f's
+settings are the workspace's template's (`--workspace` a head collection: anny-head), and so are the final
+fit's, which runs even where the template turns it off. Per stage:
 
 - floor: the true canonical body projected orthogonally onto the space (what no fit in the space can beat);
 - g: X0, posed with g's pose; f: X', posed with the registration's pose (what the round wrote before the final
@@ -128,8 +128,8 @@ def main() -> None:
     p.add_argument("--pca-truths", type=int, help="build the space from this many non-eval truths (registered_pca "
                    "first, then unregistered ones) instead of the registered_pca registrations")
     p.add_argument("--no-f", action="store_true", help="skip f (no training); the final fit runs after g")
-    p.add_argument("--f-loo-pca", action="store_true", help="also train f on the registered_pca registrations, "
-                   "each with X0 from the space of the others")
+    p.add_argument("--no-pca-pairs", action="store_true", help="train f on the registered_deform pairs alone "
+                   "(not also on the registered_pca scans, each with X0 from a space of the others)")
     p.add_argument("--json", type=Path, help="also write the per-scan figures here")
     args = p.parse_args()
     import torch
@@ -172,7 +172,7 @@ def main() -> None:
         njf_model, how = None, "skipped (--no-f)"
     else:
         njf_model, how = train_f(ws, system, fit_model, cfg, cache,
-                                 (pca_ids, shapes) if args.f_loo_pca else None)
+                                 (pca_ids, shapes) if cfg.pca_pairs and not args.no_pca_pairs else None)
     # g and f as a round runs them; the final fit is run here, from either
     round_model = RoundModel(template, fit_model, NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None),
                              None, cfg, "bm_decompose")

@@ -53,6 +53,11 @@ class BlissConfig:
     """Weight in the PCA of a registration BLiSS accepted, relative to a manual one (1: the paper's plain PCA).
     Below 1 its errors weigh less in the components while it still adds the body's shape: with a growing space
     (k_max) the components otherwise model those errors (docs/BENCHMARKS.md, "which registrations enter R_PCA")."""
+    pca_pairs: bool = True
+    """Whether f (the NJF deformer) also learns from the manual registrations of R_PCA, each scan's X0 fitted
+    with the space of the other R_PCA registrations (leave-one-out, so that X0 errs as on a new scan), besides
+    the R_DEFORM pairs (the paper's only ones). False: R_DEFORM only. Measured: docs/BENCHMARKS.md, "f from
+    every manual registration"."""
     fit: FitConfig = field(default_factory=FitConfig)
     """Settings of the projection g(S) (pose + shape fit)."""
     njf: NJFConfig = field(default_factory=NJFConfig)
@@ -99,7 +104,7 @@ class BlissConfig:
             raise ConfigError(f"njf must be an NJFConfig, got {type(self.njf).__name__}")
         if not isinstance(self.final_fit, FinalFitConfig):
             raise ConfigError(f"final_fit must be a FinalFitConfig, got {type(self.final_fit).__name__}")
-        for name in ("njf_warm_start", "evaluate_rounds"):
+        for name in ("njf_warm_start", "evaluate_rounds", "pca_pairs"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.deformer not in DEFORMERS:
@@ -169,8 +174,9 @@ class BlissConfig:
         """The config a round recorded (round.json), read as the version that wrote it ran: without a `final_fit`
         entry, no final fit; without `final_fit.passes`, one pass; without `fit.max_shape_step`, no cap on g's
         shape steps; without `fit.coarse_vertices`, g's coarse stage at every vertex; without
-        `fit.retry_chamfer_mm`, no second fit of a bad one."""
+        `fit.retry_chamfer_mm`, no second fit of a bad one; without `pca_pairs`, f from R_DEFORM alone."""
         data = dict(data)
+        data.setdefault("pca_pairs", False)  # f learned from R_DEFORM alone before the setting
         data.setdefault("final_fit", {"enabled": False})
         if isinstance(data["final_fit"], Mapping):
             data["final_fit"] = dict(data["final_fit"])
@@ -228,6 +234,8 @@ class BlissConfig:
             del data["k_max"]  # k fixed: as versions before a growing space hashed it
         if data["bliss_weight"] == 1:
             del data["bliss_weight"]  # the plain PCA: as versions before the weights hashed it
+        if not data["pca_pairs"] or not self.trains:
+            del data["pca_pairs"]  # f from R_DEFORM alone, or no f to train: as versions before the setting
         if data["fit"]["max_shape_step"] is None:
             del data["fit"]["max_shape_step"]  # likewise before the cap on g's shape steps
         if data["fit"]["retry_chamfer_mm"] is None:

@@ -17,6 +17,9 @@ class RoundPlan:
     """Registrations the shape space is built from: manual registered_pca + bliss accepted earlier."""
     r_deform: tuple[str, ...]
     """Manual registered_deform registrations (training pairs of f)."""
+    pca_pairs: tuple[str, ...]
+    """The manual registrations of R_PCA (registered_pca), f's leave-one-out training pairs where
+    `BlissConfig.pca_pairs` is set."""
     pending: tuple[str, ...]
     """Unregistered scans not yet accepted in an earlier round."""
     eval: tuple[str, ...]
@@ -37,9 +40,10 @@ def plan_round(scans, registrations, number: int, *, truth_ids: Iterable[str] = 
     manual = set(registrations.loc[registrations["source"] == "manual", "scan_id"])
     earlier = registrations[(registrations["source"] == "bliss") & (registrations["round"] < number)]
     earlier = set(earlier["scan_id"])
-    r_pca = sorted(s for s in manual if split.get(s) == "registered_pca") + sorted(earlier - manual)
+    pca_pairs = sorted(s for s in manual if split.get(s) == "registered_pca")
+    r_pca = pca_pairs + sorted(earlier - manual)
     r_deform = sorted(s for s in manual if split.get(s) == "registered_deform")
     pending = sorted(s for s, sp in split.items() if sp == "unregistered" and s not in manual and s not in earlier)
     truth = set(truth_ids)
     evals = sorted(s for s, sp in split.items() if sp == "eval" and s in truth)
-    return RoundPlan(tuple(r_pca), tuple(r_deform), tuple(pending), tuple(evals))
+    return RoundPlan(tuple(r_pca), tuple(r_deform), tuple(pca_pairs), tuple(pending), tuple(evals))

@@ -4,6 +4,7 @@ thing a scheduler changes here (builtin `map`, a thread pool's `map`, ...).
 
 1. B_PCA = PCA(R_PCA)                                        round_steps.rebuild_pca
 2. for (X, S_X) in R_DEFORM: X0 = g(S_X); train f            scan_steps.prepare_pair (per scan), retrain_deformer
+   (and R_PCA's manual ones, X0 from a space without X)
 3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)         register_and_score (per scan)
    (and, where ground truth exists, the eval split)          scan_steps.evaluate_scan (per scan)
 4. th = min(D) + std(D) (capped); accept D < th              round_threshold, decide (per scan)
@@ -57,8 +58,10 @@ def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, te
     timings["pca"] = time.perf_counter() - t
     clock.record(timings)
 
-    t = time.perf_counter()  # 2. the deformation model, trained on R_DEFORM
+    t = time.perf_counter()  # 2. the deformation model, trained on R_DEFORM (and R_PCA's manual registrations)
     pairs = list(map_fn(partial(prepare_pair, ws, number, **per_scan), plan["r_deform"])) if cfg.trains else []
+    if cfg.trains and cfg.pca_pairs:  # R_PCA's manual registrations, each X0 from a space without it
+        pairs += list(map_fn(partial(prepare_pair, ws, number, leave_one_out=True, **per_scan), plan["pca_pairs"]))
     model = retrain_deformer(ws, number, pairs, log=log)
     timings["deform"] = time.perf_counter() - t
     clock.record(timings)

@@ -100,15 +100,11 @@ def check_registrations(ws, regs: pd.DataFrame, template) -> None:
             f"template; remove those rows (or register those scans again with {template.name!r}) and run again")
 
 
-def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
-    """B_PCA = PCA(R_PCA): mean + k components of the canonical registrations of `r_pca` (manual rows first,
-    accepted bliss rows otherwise; a bliss row weighs `bliss_weight` against a manual one), saved as
-    rounds/<n>/pca.npz with its version (content hash)."""
-    from bliss_core.shape_space import fit_shape_space, load_shape_space, save_shape_space
-
-    t0 = time.perf_counter()
+def pca_training_set(ws, number: int, r_pca: Sequence[str]) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """What round `number`'s shape space is built from: the canonical registrations of `r_pca` (N, V, 3)
+    (manual rows first, accepted bliss rows otherwise), their weights in the PCA (None: all 1; a bliss row
+    weighs `bliss_weight` against a manual one) and the number of components k."""
     cfg = round_config(ws, number)
-    paths = RoundPaths.of(ws, number)
     regs = tables.read_table(ws.table_path("registrations"), "registrations")
     regs = regs.assign(_manual=regs["source"] == "manual").sort_values("_manual", ascending=False, kind="stable")
     by_id = regs.drop_duplicates("scan_id").set_index("scan_id")
@@ -116,10 +112,21 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
     if missing:
         raise WorkspaceError(f"round {number}: no registration for {missing[:5]} in {ws.table_path('registrations')}")
     verts = tables.stack_verts(by_id.loc[list(r_pca), "verts"])  # (N, V, 3)
-    k = cfg.components_for(len(r_pca))
     weights = None  # the plain PCA
     if cfg.bliss_weight != 1:
         weights = np.where(by_id.loc[list(r_pca), "_manual"].to_numpy(), 1.0, cfg.bliss_weight)
+    return verts, weights, cfg.components_for(len(r_pca))
+
+
+def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
+    """B_PCA = PCA(R_PCA): mean + k components of `pca_training_set`, saved as rounds/<n>/pca.npz with its
+    version (content hash)."""
+    from bliss_core.shape_space import fit_shape_space, load_shape_space, save_shape_space
+
+    t0 = time.perf_counter()
+    cfg = round_config(ws, number)
+    paths = RoundPaths.of(ws, number)
+    verts, weights, k = pca_training_set(ws, number, r_pca)
     inputs = dict(ids=sha256_arrays(np.array(list(r_pca))), verts=sha256_arrays(verts), k=k)
     if weights is not None:
         inputs["bliss_weight"] = cfg.bliss_weight

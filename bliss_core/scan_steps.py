@@ -48,10 +48,12 @@ def _sha256_of(ws, scan_id: str) -> str:
     return str(rows.iloc[0]) if len(rows) else ""
 
 
-def prepare_pair(ws, number: int, scan_id: str, *, models: ModelCache | None = None, log=None) -> dict:
-    """A training pair of f for a registered_deform scan S_X: X0 = g(S_X).x0 with this round's shape space,
+def prepare_pair(ws, number: int, scan_id: str, *, leave_one_out: bool = False, models: ModelCache | None = None,
+                 log=None) -> dict:
+    """A training pair of f for a manually registered scan S_X: X0 = g(S_X).x0 with this round's shape space,
     the scan un-posed with the fitted pose, the fitted pose, and the target X (its manual registration), saved
-    as rounds/<n>/pairs/<scan_id>.npz."""
+    as rounds/<n>/pairs/<scan_id>.npz. For a scan of R_PCA (`leave_one_out`), the space is the round's rebuilt
+    without its registration (same k and weights), so that X0 errs as it does on a scan the space has not seen."""
     t0 = time.perf_counter()
     models = models or ModelCache()
     cfg = round_config(ws, number)
@@ -60,6 +62,8 @@ def prepare_pair(ws, number: int, scan_id: str, *, models: ModelCache | None = N
     sha = _sha256_of(ws, scan_id)
     fit_key = sha256_arrays(np.frombuffer(repr(sorted(cfg.to_dict()["fit"].items())).encode(), np.uint8))
     expect = dict(scan_id=scan_id, scan_sha256=sha, pca_version=pca_version, fit=fit_key, pair_format=2)
+    if leave_one_out:
+        expect["leave_one_out"] = True
     found = load_candidate(path, expect)
     if found is not None:
         meta = found[0]
@@ -70,6 +74,8 @@ def prepare_pair(ws, number: int, scan_id: str, *, models: ModelCache | None = N
     if manual.empty:
         return failed_record(scan_id, BlissError("no manual registration"), "prepare a training pair", log)
     target = tables.list_to_verts(manual["verts"].iloc[0])
+    if leave_one_out:
+        fit_model = _fit_model_without(ws, number, scan_id, fit_model, pca_version, models)
     try:
         scan = load_scan(ws, scan_id)
         with kdtree_threads(cfg.torch_threads):
@@ -82,6 +88,27 @@ def prepare_pair(ws, number: int, scan_id: str, *, models: ModelCache | None = N
     save_npz(path, meta, x0=x0, scan_canonical=canonical.astype(np.float32), target=target, pose=pose)
     return dict(scan_id=scan_id, status="ok", path=str(path), key=key, fit_chamfer_mm=fit.fit_chamfer_mm,
                 reused=False, seconds=time.perf_counter() - t0)
+
+
+def _fit_model_without(ws, number: int, scan_id: str, fit_model, pca_version: str, models: ModelCache):
+    """g with round `number`'s shape space rebuilt without `scan_id`'s registration (a member of R_PCA)."""
+    from bliss_core.fit import FitModel
+    from bliss_core.plan import plan_round
+    from bliss_core.round_steps import pca_training_set
+    from bliss_core.shape_space import fit_shape_space
+
+    def load():
+        scans = tables.read_table(ws.table_path("scans"), "scans")
+        plan = plan_round(scans, tables.read_table(ws.table_path("registrations"), "registrations"), number)
+        return list(plan.r_pca), *pca_training_set(ws, number, plan.r_pca)
+
+    r_pca, verts, weights, k = models.get(("pca training set", str(ws.root), number, pca_version), load)
+    keep = np.array([s != scan_id for s in r_pca])
+    if keep.all():
+        raise BlissError(f"{scan_id} is not in round {number}'s R_PCA: it has no leave-one-out space")
+    space = fit_shape_space(verts[keep].astype(np.float64), k=min(k, int(keep.sum()) - 1),
+                            weights=None if weights is None else weights[keep])
+    return FitModel(fit_model.template, space, fit_model.config)
 
 
 def register_scan(ws, number: int, scan_id: str, *, models: ModelCache | None = None, log=None) -> dict:

@@ -3,6 +3,7 @@ there), each per-scan step mapped as a task over the scans.
 
 1. B_PCA = PCA(R_PCA)                                    rebuild_pca
 2. for (X, S_X) in R_DEFORM: X0 = g(S_X); train f        prepare_pair (per scan), retrain_deformer
+   (and R_PCA's manual ones, X0 from a space without X)
 3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)     register_scan -> score_scan (per scan)
    (and, where ground truth exists, the eval split)      evaluate_scan (per scan)
 4. th = min(D) + std(D) (capped); accept D < th          compute_threshold, prune_scan (per scan)
@@ -62,11 +63,16 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
     timings["pca"] = time.perf_counter() - t
     clock.record(timings)
 
-    t = time.perf_counter()  # 2. the deformation model, trained on R_DEFORM
+    t = time.perf_counter()  # 2. the deformation model, trained on R_DEFORM (and R_PCA's manual registrations)
     pairs = []
     if cfg.trains:
-        log.info(f"round {number}: fitting the shape space to the {len(plan['r_deform'])} training scans")
-        pairs = _results(prepare_pair.map(unmapped(workspace), unmapped(number), plan["r_deform"]))
+        loo = plan["pca_pairs"] if cfg.pca_pairs else []
+        log.info(f"round {number}: fitting the shape space to the {len(plan['r_deform']) + len(loo)} training scans"
+                 + (f" ({len(loo)} of R_PCA, each with a space without it)" if loo else ""))
+        futures = list(prepare_pair.map(unmapped(workspace), unmapped(number), plan["r_deform"]))
+        if loo:
+            futures += prepare_pair.map(unmapped(workspace), unmapped(number), loo, leave_one_out=unmapped(True))
+        pairs = _results(futures)
     model = retrain_deformer(workspace, number, pairs)
     timings["deform"] = time.perf_counter() - t
     clock.record(timings)

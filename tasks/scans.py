@@ -26,9 +26,11 @@ def _open(workspace: str, number: int):
 
 
 @task(name="prepare_pair", task_run_name="prepare-pair-{scan_id}", **NO_CACHE_OPTIONS)
-def prepare_pair(workspace: str, number: int, scan_id: str) -> dict:
-    """A training pair of f for a registered_deform scan (`scan_steps.prepare_pair`)."""
-    return scan_steps.prepare_pair(_open(workspace, number), number, scan_id, models=_common.MODELS, log=logger())
+def prepare_pair(workspace: str, number: int, scan_id: str, leave_one_out: bool = False) -> dict:
+    """A training pair of f for a manually registered scan; `leave_one_out` for one of R_PCA
+    (`scan_steps.prepare_pair`)."""
+    return scan_steps.prepare_pair(_open(workspace, number), number, scan_id, leave_one_out=leave_one_out,
+                                   models=_common.MODELS, log=logger())
 
 
 @task(name="register_scan", task_run_name="register-{scan_id}", **NO_CACHE_OPTIONS)

@@ -62,7 +62,7 @@ class TestBlissConfig:
         """Digests key every stored result. A round recorded before the final fit existed (no `final_fit` in
         its round.json) ran without it, and without the cap on g's shape steps: it keeps the digest it had; the
         default settings now include both, and g's coarse stage at a subset of the model's vertices."""
-        old = {k: v for k, v in BlissConfig().to_dict().items() if k != "final_fit"}
+        old = {k: v for k, v in BlissConfig().to_dict().items() if k not in ("final_fit", "pca_pairs")}
         old["fit"] = {k: v for k, v in old["fit"].items()
                       if k not in ("max_shape_step", "coarse_vertices", "retry_chamfer_mm")}
         assert BlissConfig.recorded(old).digest() == "f688f7f2c375a4a0"
@@ -72,7 +72,7 @@ class TestBlissConfig:
         assert not BlissConfig.recorded(old).final_fit.enabled
         # a round recorded with the first final fit (one pass of 3 alternations of 4 x 4 solves; no `passes` then)
         # and g's coarse stage at every vertex (no `coarse_vertices` then) keeps its digest too
-        first = BlissConfig().to_dict()
+        first = {k: v for k, v in BlissConfig().to_dict().items() if k != "pca_pairs"}
         first["final_fit"] = {k: v for k, v in dict(first["final_fit"], alternations=3, offset_iterations=4,
                                                     solves_per_match=4).items()
                               if k not in ("passes", "restart_shape_prior")}
@@ -82,12 +82,16 @@ class TestBlissConfig:
         assert BlissConfig.recorded(first).final_fit.passes == 1
         # and a round recorded before g ran a bad fit again (no `retry_chamfer_mm` then) keeps the digest the
         # default settings had until then
-        before_retry = BlissConfig().to_dict()
+        before_retry = {k: v for k, v in BlissConfig().to_dict().items() if k != "pca_pairs"}
         before_retry["fit"] = {k: v for k, v in before_retry["fit"].items() if k != "retry_chamfer_mm"}
         assert BlissConfig.recorded(before_retry).digest() == "a004a8bc9070ceb9"
         assert BlissConfig.recorded(before_retry).fit.retry_chamfer_mm is None
-        assert BlissConfig().digest() == "ce44ffd56f177416"
-        assert BlissConfig(deformer="none").digest() == "281422d6efae38a1"
+        # and a round recorded before f learned from R_PCA's manual registrations too (no `pca_pairs` then)
+        before_pca_pairs = {k: v for k, v in BlissConfig().to_dict().items() if k != "pca_pairs"}
+        assert BlissConfig.recorded(before_pca_pairs).digest() == "ce44ffd56f177416"
+        assert not BlissConfig.recorded(before_pca_pairs).pca_pairs
+        assert BlissConfig().digest() == "c2ce6296a3aea651"
+        assert BlissConfig(deformer="none").digest() == "281422d6efae38a1"  # no f: the setting changes nothing
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

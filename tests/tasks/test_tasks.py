@@ -229,6 +229,37 @@ def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_fi
     assert not np.array_equal(arrays["verts"], arrays["x0"])  # X' = f(X0, S), not X0
 
 
+def test_a_pair_from_r_pca_is_fitted_with_a_space_that_has_not_seen_it(tiny_workspace, tmp_path, template_file):
+    from bliss_core.models import ModelCache
+    from bliss_core.scan_steps import _fit_model_without
+    from bliss_core.shape_space import project, reconstruct
+    from bliss_core.workspace import Workspace
+
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF)).to_dict()
+    plan = start_round.fn(str(ws), 1, cfg, template_file)
+    assert plan["pca_pairs"] == plan["r_pca"]  # round 1: R_PCA is the manual registered_pca registrations
+    rebuild_pca.fn(str(ws), 1, plan["r_pca"])
+    scan_id = plan["pca_pairs"][0]
+    pair = prepare_pair.fn(str(ws), 1, scan_id, leave_one_out=True)
+    assert pair["status"] == "ok" and prepare_pair.fn(str(ws), 1, scan_id, leave_one_out=True)["reused"]
+    meta, arrays = load_candidate(pair["path"])
+    assert meta["leave_one_out"]
+    # the space it was fitted with lacks the scan's registration: the registration lies farther off it (here
+    # 7.4 mm a vertex against 3.9 mm for the round's space, which holds it in its 8 components)
+    models = ModelCache()
+    full, version = models.fit_model(Workspace.open(ws), 1)
+    without = _fit_model_without(Workspace.open(ws), 1, scan_id, full, version, models)
+    assert without.space.n_train == full.space.n_train - 1
+    target = arrays["target"].astype(np.float64)
+    off = lambda space: np.abs(reconstruct(space, project(space, target)) - target).mean()  # noqa: E731
+    assert 1.5 * off(full.space) < off(without.space)
+    # the round trains f on the R_DEFORM pairs and these
+    assert start_round.fn(str(ws), 1, cfg, template_file)["pca_pairs"] == plan["pca_pairs"]
+    model = retrain_deformer.fn(str(ws), 1, [prepare_pair.fn(str(ws), 1, plan["r_deform"][0]), pair])
+    assert model["n_pairs"] == 2
+
+
 def test_a_failed_fit_is_never_accepted():
     """Issue 16, item 4: a registration whose fit failed is not accepted, whatever its score."""
     from tasks import prune_scan

@@ -140,7 +140,7 @@ def main() -> None:
     from bliss_core.deformers import NJFDeformer, NoDeformer
     from bliss_core.fit import FitModel
     from bliss_core.models import RoundModel
-    from bliss_core.register import pose_registration, register_points
+    from bliss_core.register import pose_registration, refine, register_points
     from scipy.stats import spearmanr
 
     torch.set_num_threads(1)
@@ -206,7 +206,11 @@ def main() -> None:
         for name, (verts, pose) in inputs.items():
             if name[6:-1] not in args.final_from.split(","):
                 continue
-            out = final_fit(fit_model, verts, pose, scan.points, final_cfg, solver=solver, index=index)
+            if name == "final(f)":  # from X', and from X0 where that ends farther from the scan, as a round does
+                out = refine(fit_model, verts, pose, scan.points, final_cfg, solver, index,
+                             fallback=(reg.x0, reg.fit_pose, reg.fit_chamfer_mm))
+            else:
+                out = final_fit(fit_model, verts, pose, scan.points, final_cfg, solver=solver, index=index)
             seconds[name] = out.seconds
             posed = pose_registration(template, out.verts, out.pose)
             measure(st, name, out.verts, posed, truth, scan, truth_posed, template.faces, regions)

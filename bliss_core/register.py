@@ -4,8 +4,9 @@
 
 1. g: projection of the scan on the shape space, (betas, theta) (`fit.project_scan`), X0 = mean + B betas;
 2. f: the round's deformer, X' = f(X0, theta, S) (`deformers`; X' = X0 for PCA only);
-3. the final fit of the registration to the scan (`final_fit`): pose, shape coefficients and smooth canonical
-   offsets, so that the posed registration X overlays the scan (X = X' when the config turns it off);
+3. the final fit of the registration to the scan (`final_fit`, `refine`): pose, shape coefficients and smooth
+   canonical offsets, so that the posed registration X overlays the scan (X = X' when the config turns it off);
+   from X0 as well when the fit from X' ends farther from the scan than g's fit;
 4. pose: X posed with its pose (LBS, joints regressed from X), in the scan's pipeline frame; the final fit
    returns X posed already, and a deformer that poses X' itself (the baselines) keeps its posing when there
    is no final fit;
@@ -33,8 +34,8 @@ from bliss_core.models import RoundModel
 from bliss_core.subsample import subsample_points
 from bliss_core.template import Template
 
-__all__ = ["ScanRegistration", "deform_pair", "evaluate_registration", "pose_registration", "register_points",
-           "scan_index", "score_registration"]
+__all__ = ["ScanRegistration", "deform_pair", "evaluate_registration", "pose_registration", "refine",
+           "register_points", "scan_index", "score_registration"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,8 +76,8 @@ def register_points(model: RoundModel, points, index: ScanIndex | None = None) -
     t2 = time.perf_counter()
     verts, pose, posed = deformed.verts, deformed.pose, deformed.posed
     if model.offset_solver is not None:  # 3. the final fit
-        refined = final_fit(model.fit_model, verts, pose, points, model.config.final_fit, model.offset_solver,
-                            index)
+        refined = refine(model.fit_model, verts, pose, points, model.config.final_fit, model.offset_solver, index,
+                         fallback=(fit.x0, fit_pose, fit.fit_chamfer_mm))
         verts, pose, posed = refined.verts, refined.pose, refined.posed
     if posed is None:  # 4. pose
         posed = pose_registration(model.template, verts, pose)
@@ -85,6 +86,19 @@ def register_points(model: RoundModel, points, index: ScanIndex | None = None) -
                             fit_chamfer_mm=float(fit.fit_chamfer_mm), converged=bool(fit.converged),
                             message=fit.message, seconds_fit=t1 - t0, seconds_deform=t2 - t1,
                             seconds_final_fit=time.perf_counter() - t2)
+
+
+def refine(fit_model: FitModel, verts, pose, points, config, solver, index: ScanIndex, fallback):
+    """Stage 3: the final fit from f's X' (`verts`, `pose`). fallback: (X0, g's pose, g's fit Chamfer in mm).
+    When the fit from X' ends farther from the scan (Chamfer) than g's fit did, X' was a start it could not
+    recover from (f moved the posed body centimetres off the scan): it runs from X0 with g's pose too, and the
+    closer of the two is kept. Returns a `final_fit.FinalFitResult`."""
+    x0, x0_pose, x0_chamfer_mm = fallback
+    refined = final_fit(fit_model, verts, pose, points, config, solver, index)
+    if verts is x0 or chamfer(refined.posed, index).chamfer_mm <= x0_chamfer_mm:
+        return refined
+    from_x0 = final_fit(fit_model, x0, x0_pose, points, config, solver, index)
+    return min((refined, from_x0), key=lambda r: chamfer(r.posed, index).chamfer_mm)
 
 
 def scan_index(points) -> ScanIndex:

@@ -208,8 +208,8 @@ def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version
     history = dict(loss_first=hist["loss"][0], loss_last=hist["loss"][-1], steps=hist["steps"],
                    seconds=hist["seconds"], seconds_per_step=hist["seconds_per_step"],
                    best_epoch=hist.get("best_epoch"), validation_loss=(hist.get("validation_loss") or [None])[-1],
-                   **{k: hist[k] for k in ("correction_ridge_weight", "correction_loo_rmse_cm", "x0_rmse_cm")
-                      if k in hist})
+                   **{k: hist[k] for k in ("correction_ridge_weight", "correction_translation_ridge_weight",
+                                           "correction_loo_rmse_cm", "x0_rmse_cm") if k in hist})
     write_json(paths.njf_info, dict(version=version, inputs=inputs, history=history, path=str(paths.njf)))
     log.info(f"round {number}: deformation model trained on {len(samples)} pairs in {hist['seconds']:.0f} s, "
              f"loss {hist['loss'][0]:.3g} -> {hist['loss'][-1]:.3g}"

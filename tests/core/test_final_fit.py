@@ -87,6 +87,29 @@ def test_keeps_a_registration_that_overlays_its_scan(template, space, model):
     assert v2v_cm(result.posed, posed) < 0.45
 
 
+def test_a_start_the_fit_cannot_recover_from_falls_back_to_x0(template, space, model):
+    """`register.refine`: from an X' that f moved far off the body (here 25 % too tall) the fit ends farther from
+    the scan than g's fit of X0 did, so it runs from X0 too and keeps the closer; from a good X' it is the plain
+    final fit."""
+    from bliss_core.chamfer import ScanIndex, chamfer
+    from bliss_core.register import refine
+
+    shape = reconstruct(space, np.random.default_rng(6).normal(0, 0.7, space.n_components))
+    posed, pose = posed_body(template, shape, 6)
+    points = scan_of(template, posed, 6)
+    index = ScanIndex(points)
+    x0_posed = skinning.pose_verts(shape, pose, template.weights, template.joint_regressor, template.parents)
+    fallback = (shape, pose, chamfer(x0_posed, index).chamfer_mm)  # g's X0, its pose and its fit Chamfer
+    config, solver = FinalFitConfig(), OffsetSolver(template.faces, template.n_verts, FinalFitConfig())
+    bad = shape.mean(0) + 1.25 * (shape - shape.mean(0))
+    alone = final_fit(model, bad, pose, points, config, solver, index)
+    assert chamfer(alone.posed, index).chamfer_mm > fallback[2]  # the fit from the bad start ends off the scan
+    kept = refine(model, bad, pose, points, config, solver, index, fallback)
+    assert chamfer(kept.posed, index).chamfer_mm <= fallback[2] and v2v_centred_cm(kept.verts, shape) < 0.5
+    good = refine(model, shape, pose, points, config, solver, index, fallback)
+    assert np.array_equal(good.verts, final_fit(model, shape, pose, points, config, solver, index).verts)
+
+
 def test_leaves_an_unseen_region_near_where_it_was(template, space, model):
     """A hole (the scan points of the head removed) carries no penalty: the head follows the neck smoothly
     but is not pulled onto the shoulders."""

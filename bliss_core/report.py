@@ -271,9 +271,11 @@ def _fmt_rho(v) -> str:
 
 
 def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Sequence[Mapping],
-                       model_version: str) -> tuple[str, list[tuple[str, bytes]]]:
+                       model: Mapping) -> tuple[str, list[tuple[str, bytes]]]:
     """reports/round-NNN.md and its histograms (PNG) for a committed round of workspace `ws`: its `rounds` row,
-    threshold record, scores and model version. Returns (markdown body, [(name, png bytes)])."""
+    threshold record, scores and model record (`retrain_deformer`'s: model_version, n_pairs). Returns (markdown
+    body, [(name, png bytes)])."""
+    model_version = model["model_version"]
     from bliss_core import tables
     from bliss_core.round_store import round_config
 
@@ -300,7 +302,7 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
         f"# BLiSS round {number}",
         "",
         f"- shape space of {row.get('k')} components built from **{row['n_pca']}** registrations; deformation model "
-        f"from {row['n_deform']} pairs",
+        f"from {model.get('n_pairs', row['n_deform'])} pairs ({row['n_deform']} of R_DEFORM)",
         f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
         f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = best {_fmt(th['min_mm'], 'mm')} + spread "
         f"{_fmt(th['std_mm'], 'mm')}{cap}",

@@ -77,7 +77,7 @@ def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, te
     decisions = [decide(s, th["threshold_mm"]) for s in scores]
     timings = clock.record(timings)  # this attempt's and the earlier ones' (a resumed round did work before)
     row = commit_round(ws, number, plan, decisions, th, timings, log=log)
-    write_round_report(ws, number, row, th, scores, model["model_version"])
+    write_round_report(ws, number, row, th, scores, model)
     return row
 
 

@@ -136,13 +136,14 @@ def _collect(futures) -> tuple[list, list[str]]:
 
 def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: dict):
     """The round's artifacts (figures table, rounds table, markdown summary with histograms) and its report."""
-    body, images = write_round_report(ws, number, row, th, scores, model["model_version"])
+    body, images = write_round_report(ws, number, row, th, scores, model)
     unit = workspace_unit(ws)  # the rounds table keeps cm; a head's figures are shown in mm
     length = lambda cm: length_in(cm, unit)  # noqa: E731
     figures = [
         ("R_PCA size (registrations in the shape space)", row["n_pca"]),
         ("components of the shape space (k)", row.get("k")),
-        ("R_DEFORM size (training pairs of the deformation model)", row["n_deform"]),
+        ("R_DEFORM size", row["n_deform"]),
+        ("training pairs of the deformation model (R_DEFORM and R_PCA's manual ones)", model.get("n_pairs")),
         ("pending scans at the start of the round", row["n_pending"]),
         ("scans scored", len(scores)),
         ("acceptance threshold (mm)", th["threshold_mm"]),

@@ -15,8 +15,8 @@ the centroid off by about 1 cm per axis), and that error of X0 follows the fitte
 from the pose's joint rotations (root excluded: it only places the scan) to the per-vertex residual X - X0 is
 fitted in closed form on the training pairs, the residual's shape and its mean (the centroid's shift) each with
 its own ridge weight picked by exact leave-one-out error and kept only where an outer leave-one-out of the whole
-fit beats a zero correction (`fit_pose_correction`), and added to the output: X' = Poisson(P) + mean(X0) + C(pose). The
-network is trained on what the correction leaves, X - C_loo(pose) (each pair's leave-one-out correction, so
+fit beats a zero correction (`fit_pose_correction`), and added to the output: X' = Poisson(P) + mean(X0) +
+C(pose). The network is trained on what the correction leaves, X - C_loo(pose) (each pair's leave-one-out correction, so
 it sees the error a new scan will have). Its effect is measured in docs/BENCHMARKS.md (benchmarks/bm_njf.py --real).
 
 Inputs are plain arrays (no dependency on the projection fit g):

@@ -100,7 +100,11 @@ class _Ridge:
 
 def _nested_mse(F: np.ndarray, Y: np.ndarray, ridge_weights) -> float:
     """MSE of the whole procedure (standardize, choose the weight by leave-one-out, fit) on each pair when it
-    is fitted without that pair (outer leave-one-out): the choice of the weight is part of what is measured."""
+    is fitted without that pair (outer leave-one-out): the choice of the weight is part of what is measured.
+    Every step acts on Y (N, M) from the left, so Y is replaced by its coordinates in its own row space (N, <= N),
+    which keeps every residual's norm: the same MSE at N^2 instead of N * M per fold."""
+    gram_eigvals, gram_eigvecs = np.linalg.eigh(Y @ Y.T)
+    Y = gram_eigvecs * np.sqrt(np.clip(gram_eigvals, 0.0, None))  # Y = this @ Q with Q's rows orthonormal
     errors = []
     for i in range(len(Y)):
         rest = np.arange(len(Y)) != i

@@ -275,10 +275,10 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
     """reports/round-NNN.md and its histograms (PNG) for a committed round of workspace `ws`: its `rounds` row,
     threshold record, scores and model record (`retrain_deformer`'s: model_version, n_pairs). Returns (markdown
     body, [(name, png bytes)])."""
-    model_version = model["model_version"]
     from bliss_core import tables
     from bliss_core.round_store import round_config
 
+    model_version = model["model_version"]
     registered = f"PCA + {round_config(ws, number).deformer} + final fit"
     unit = workspace_unit(ws)  # a head's errors are a few mm
     per_cm = UNIT_PER_CM[unit]

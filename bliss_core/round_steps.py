@@ -78,10 +78,10 @@ def start_round(ws, number: int, cfg: BlissConfig, template_path: str, *, log=No
                           n_eval=len(plan.eval)),
                 started_at=(old or {}).get("started_at", utc_now()))
     write_json(paths.info, info)
+    also = f" and {len(plan.pca_pairs)} of R_PCA" if cfg.trains and cfg.pca_pairs else ""
     (log or _LOG).info(
         f"round {number}: shape space from {len(plan.r_pca)} registrations, deformation model from "
-        f"{len(plan.r_deform)} pairs" + (f" and {len(plan.pca_pairs)} of R_PCA" if cfg.trains and cfg.pca_pairs else "")
-        + f", {len(plan.pending)} scans waiting to be registered, "
+        f"{len(plan.r_deform)} pairs{also}, {len(plan.pending)} scans waiting to be registered, "
         f"{len(plan.eval)} held-out scans with ground truth" + (" (resuming)" if old else ""))
     return dict(round=number, **plan.to_dict(), config_digest=cfg.digest(), resumed=old is not None,
                 complete=info["status"] == "complete")

@@ -139,11 +139,10 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: di
     body, images = write_round_report(ws, number, row, th, scores, model)
     unit = workspace_unit(ws)  # the rounds table keeps cm; a head's figures are shown in mm
     length = lambda cm: length_in(cm, unit)  # noqa: E731
-    figures = [
+    figures = [  # the UI shows 10 rows a page: the first page ends with the accepted count
         ("R_PCA size (registrations in the shape space)", row["n_pca"]),
         ("components of the shape space (k)", row.get("k")),
         ("R_DEFORM size", row["n_deform"]),
-        ("training pairs of the deformation model (R_DEFORM and R_PCA's manual ones)", model.get("n_pairs")),
         ("pending scans at the start of the round", row["n_pending"]),
         ("scans scored", len(scores)),
         ("acceptance threshold (mm)", th["threshold_mm"]),
@@ -156,6 +155,7 @@ def _publish(ws, number: int, row: dict, th: dict, scores: list[dict], model: di
         (f"held-out posed v2v of the registration, scan frame ({unit})", length(row["posed_v2v_cm"])),
         (f"held-out raw canonical v2v, PCA only ({unit})", length(row["v2v_pca_cm"])),
         (f"held-out raw canonical v2v, registration ({unit})", length(row["v2v_cm"])),
+        ("training pairs of the deformation model (R_DEFORM and R_PCA's manual ones)", model.get("n_pairs")),
         ("seconds: shape space", row["seconds_pca"]),
         ("seconds: deformation model (pairs + training)", row["seconds_deform"]),
         ("seconds: registering and scoring", row["seconds_register"]),

@@ -87,11 +87,11 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None):
             samples.append(prepare_sample(system, x0, canonical, target, pose=fit.pose, config=cfg.njf))
     if loo_pca:
         from bliss_core.fit import FitModel
-        from bliss_core.shape_space import fit_shape_space
+        from bliss_core.shape_space import fit_shape_space_without
         pca_ids, shapes = loo_pca
         for i, scan_id in enumerate(pca_ids):
-            others = np.delete(shapes, i, axis=0)
-            loo_model = FitModel(fit_model.template, fit_shape_space(others, k=fit_model.space.n_components), cfg.fit)
+            loo_space = fit_shape_space_without(shapes, i, k=fit_model.space.n_components)
+            loo_model = FitModel(fit_model.template, loo_space, cfg.fit)
             x0, canonical, fit = deform_pair(loo_model, load_scan(ws, scan_id).points)
             if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
                 samples.append(prepare_sample(system, x0, canonical, shapes[i], pose=fit.pose, config=cfg.njf))

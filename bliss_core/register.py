@@ -95,10 +95,13 @@ def refine(fit_model: FitModel, verts, pose, points, config, solver, index: Scan
     closer of the two is kept. Returns a `final_fit.FinalFitResult`."""
     x0, x0_pose, x0_chamfer_mm = fallback
     refined = final_fit(fit_model, verts, pose, points, config, solver, index)
-    if verts is x0 or chamfer(refined.posed, index).chamfer_mm <= x0_chamfer_mm:
+    if verts is x0:  # no deformer: X' is X0
+        return refined
+    refined_mm = chamfer(refined.posed, index).chamfer_mm
+    if refined_mm <= x0_chamfer_mm:
         return refined
     from_x0 = final_fit(fit_model, x0, x0_pose, points, config, solver, index)
-    return min((refined, from_x0), key=lambda r: chamfer(r.posed, index).chamfer_mm)
+    return from_x0 if chamfer(from_x0.posed, index).chamfer_mm < refined_mm else refined
 
 
 def scan_index(points) -> ScanIndex:

@@ -95,7 +95,7 @@ def _fit_model_without(ws, number: int, scan_id: str, fit_model, pca_version: st
     from bliss_core.fit import FitModel
     from bliss_core.plan import plan_round
     from bliss_core.round_steps import pca_training_set
-    from bliss_core.shape_space import fit_shape_space
+    from bliss_core.shape_space import fit_shape_space_without
 
     def load():
         scans = tables.read_table(ws.table_path("scans"), "scans")
@@ -103,11 +103,9 @@ def _fit_model_without(ws, number: int, scan_id: str, fit_model, pca_version: st
         return list(plan.r_pca), *pca_training_set(ws, number, plan.r_pca)
 
     r_pca, verts, weights, k = models.get(("pca training set", str(ws.root), number, pca_version), load)
-    keep = np.array([s != scan_id for s in r_pca])
-    if keep.all():
+    if scan_id not in r_pca:
         raise BlissError(f"{scan_id} is not in round {number}'s R_PCA: it has no leave-one-out space")
-    space = fit_shape_space(verts[keep].astype(np.float64), k=min(k, int(keep.sum()) - 1),
-                            weights=None if weights is None else weights[keep])
+    space = fit_shape_space_without(verts, r_pca.index(scan_id), k, weights)
     return FitModel(fit_model.template, space, fit_model.config)
 
 

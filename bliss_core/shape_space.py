@@ -45,6 +45,7 @@ __all__ = [
     "ShapeSpace",
     "ShapeSpaceError",
     "fit_shape_space",
+    "fit_shape_space_without",
     "load_shape_space",
     "project",
     "reconstruct",
@@ -281,6 +282,14 @@ def fit_shape_space(verts, k: int = 11, weights=None) -> ShapeSpace:
         explained_variance_ratio=sing**2 / total_var,
         n_train=n,
     )
+
+
+def fit_shape_space_without(verts, index: int, k: int = 11, weights=None) -> ShapeSpace:
+    """`fit_shape_space` of the registrations `verts` (N, V, 3) but the one at `index` (leave-one-out: a space
+    that has not seen it), with min(k, N - 2) components; weights (N,) as there, or None."""
+    keep = np.arange(len(verts)) != index
+    return fit_shape_space(np.asarray(verts)[keep].astype(np.float64), k=min(k, int(keep.sum()) - 1),
+                           weights=None if weights is None else np.asarray(weights)[keep])
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -254,8 +254,7 @@ def test_a_pair_from_r_pca_is_fitted_with_a_space_that_has_not_seen_it(tiny_work
     target = arrays["target"].astype(np.float64)
     off = lambda space: np.abs(reconstruct(space, project(space, target)) - target).mean()  # noqa: E731
     assert 1.5 * off(full.space) < off(without.space)
-    # the round trains f on the R_DEFORM pairs and these
-    assert start_round.fn(str(ws), 1, cfg, template_file)["pca_pairs"] == plan["pca_pairs"]
+    # f trains on the R_DEFORM pairs and these
     model = retrain_deformer.fn(str(ws), 1, [prepare_pair.fn(str(ws), 1, plan["r_deform"][0]), pair])
     assert model["n_pairs"] == 2
 

@@ -81,6 +81,7 @@ def make_shapes(bodies, names, seed):
 def generate(template, names, layouts, seed, cache: Path):
     """{(body, layout): dict(points (pipeline frame), canonical, posed (pipeline frame), yaw_deg, height)}."""
     from bliss_core.scan_io import _pipeline_transform, transform_points
+    from bliss_core.template_profile import BODY
 
     out, todo = {}, []
     for n in names:
@@ -113,7 +114,8 @@ def generate(template, names, layouts, seed, cache: Path):
         shift = place_on_floor(posed, rng, PoseSampling().placement_sd_m)
         posed = posed + shift
         scan = scan_mesh(posed, faces, ScannerConfig(**LAYOUTS[lay]), rng)
-        matrix, _, _ = _pipeline_transform(scan.points.astype(np.float64), Path(n), None, None)
+        matrix, _, _ = _pipeline_transform(scan.points.astype(np.float64), Path(n), None, None,
+                                           BODY.scan_height_range_m)
         item = dict(points=transform_points(matrix, scan.points).astype(np.float32),
                     canonical=(template.from_anny @ canon["verts"][k]).astype(np.float32),
                     posed=transform_points(matrix, template.from_anny @ posed).astype(np.float32),

@@ -174,7 +174,8 @@ class BlissConfig:
         """The config a round recorded (round.json), read as the version that wrote it ran: without a `final_fit`
         entry, no final fit; without `final_fit.passes`, one pass; without `fit.max_shape_step`, no cap on g's
         shape steps; without `fit.coarse_vertices`, g's coarse stage at every vertex; without
-        `fit.retry_chamfer_mm`, no second fit of a bad one; without `pca_pairs`, f from R_DEFORM alone."""
+        `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the space alone; without
+        `pca_pairs`, f from R_DEFORM alone."""
         data = dict(data)
         data.setdefault("pca_pairs", False)  # f learned from R_DEFORM alone before the setting
         data.setdefault("final_fit", {"enabled": False})
@@ -186,6 +187,7 @@ class BlissConfig:
             data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
             data["fit"].setdefault("coarse_vertices", None)  # nor a coarse stage at a subset of the vertices
             data["fit"].setdefault("retry_chamfer_mm", None)  # nor a second fit of a bad one
+            data["fit"].setdefault("bone_length_sd", None)  # nor segment lengths beside the space
         return cls.from_dict(data)
 
     @classmethod
@@ -242,6 +244,8 @@ class BlissConfig:
             del data["fit"]["retry_chamfer_mm"]  # likewise before a bad fit was run again
         if data["fit"]["coarse_vertices"] is None:
             del data["fit"]["coarse_vertices"]  # and before the coarse stage used a subset of the vertices
+        if data["fit"]["bone_length_sd"] is None:
+            del data["fit"]["bone_length_sd"]  # and before g fitted segment lengths
         data["use_njf"] = data["deformer"] != "none"
         if data["deformer"] in ("none", "njf"):
             del data["deformer"]

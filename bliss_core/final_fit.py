@@ -5,8 +5,9 @@ after f changed the shape. This stage refines them, in the SMPL+D / coregistrati
 
     X = X' + B beta + D,        posed = LBS(X, theta)
 
-with B beta the whitened shape components of the round's space (shape freedom while the pose is fitted) and
-D (V, 3) free per-vertex offsets in the canonical pose. It alternates:
+with B beta the whitened shape components of g's model (the round's space and the template's segment lengths,
+`fit_model`: shape freedom while the pose is fitted) and D (V, 3) free per-vertex offsets in the canonical pose.
+It alternates:
 
 1. pose step: a few Levenberg-Marquardt iterations of g's energy (`fit_energy` module doc: robust two-way
    point-to-plane terms, holes carry no penalty, outliers down-weighted; g's priors at their fine-stage
@@ -114,7 +115,8 @@ class FinalFitResult:
     pose: np.ndarray  # (J*3 + 3,)
     posed: np.ndarray  # (V, 3) X posed with `pose` (the optimized bones; others keep zero rotation)
     offsets: np.ndarray  # (V, 3) D
-    betas: np.ndarray  # (K,) whitened, relative to X'
+    betas: np.ndarray  # (FitModel.n_shape,) whitened, relative to X' (after more than one pass: the space's
+    # coefficients' change, the segment lengths' share in D)
     seconds: float
 
 
@@ -222,7 +224,7 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
     rng = np.random.default_rng(cfg.seed)
     subset = scan[rng.choice(len(scan), min(cfg.points, len(scan)), replace=False)]
     stage = fit_energy._Stage.of_index(subset, index if index is not None else ScanIndex(scan))
-    state = _state_of(model, pose, np.zeros(model.space.n_components))
+    state = _state_of(model, pose, np.zeros(model.n_shape))
     final, offsets = _fit_pass(model, start, np.zeros_like(start), state, stage, subset, solver, cfg, fine_cfg,
                                cfg.passes == 1)
     betas = state.betas.copy()
@@ -230,11 +232,13 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
     for later in range(1, cfg.passes):
         # the same shape, split anew: its projection on the space, and offsets from it
         base = reconstruct(model.space, project(model.space, final))
-        state.betas = np.zeros(model.space.n_components)
+        state.betas = np.zeros(model.n_shape)
         final, _ = _fit_pass(model, base, final - base, state, stage, subset, solver, cfg, held,
                              later == cfg.passes - 1)
     if cfg.passes > 1:  # X = X' + B beta + D: beta the change of the space's coefficients, D what they miss
-        betas = project(model.space, final) - project(model.space, start)
+        k = model.space.n_components
+        betas = np.zeros(model.n_shape)  # (the segment lengths' share is in D)
+        betas[:k] = project(model.space, final) - project(model.space, start)
         offsets = final - start - model.basis @ betas
     posed = fit_model._evaluate(_at_shape(model, final, False), state).verts
     return FinalFitResult(verts=final, pose=_pose_of(model, state), posed=posed, offsets=offsets,

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -32,10 +32,10 @@ __all__ = ["FitConfig", "FitModel", "FitResult", "project_scan"]
 class FitResult:
     """Outcome of one projection. Arrays in metres; `pose` is the template's full pose vector (J*3 + 3)."""
 
-    betas: np.ndarray  # (K,) whitened
+    betas: np.ndarray  # (K,) whitened coefficients of the shape space
     pose: np.ndarray  # (J*3 + 3,)
     translation: np.ndarray  # (3,) root translation (also the last 3 entries of `pose`)
-    x0: np.ndarray  # (V, 3) canonical PCA fit
+    x0: np.ndarray  # (V, 3) canonical PCA fit (the space's shape, its segments lengthened by `lengths_m`)
     posed: np.ndarray  # (V, 3) posed model, in the scan's frame
     fit_chamfer_mm: float  # two-sided mean Chamfer of `posed` against the whole scan
     iterations: int
@@ -44,6 +44,8 @@ class FitResult:
     yaw_deg: float
     message: str = ""
     attempts: int = 1  # 2 when the first fit's Chamfer was above `FitConfig.retry_chamfer_mm` and it was refitted
+    lengths_m: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (E,) lengthening of each of the
+    # template's length segments (`TemplateProfile.length_segments`), metres; empty when g fits none
 
 
 def _check_scan(points) -> np.ndarray:
@@ -60,7 +62,7 @@ def _check_scan(points) -> np.ndarray:
 
 def _free_parameters(m: FitModel, rigid: bool) -> np.ndarray:
     """Indices of the parameters optimized: all, or only the translation and the root rotation (rigid)."""
-    n_groups, k = len(m.bones), m.space.n_components
+    n_groups, k = len(m.bones), m.n_shape
     n_params = 3 + 3 * n_groups + k
     if not rigid:
         return np.arange(n_params)
@@ -178,7 +180,9 @@ def _fit(model: FitModel, scan: np.ndarray, index: ScanIndex, cfg: FitConfig) ->
     pose[-3:] = s.transl
     x0 = model.mean + model.basis @ s.betas
     yaw = float(np.degrees(Rotation.from_matrix(s.rot[0]).as_euler("zyx")[0]))
-    return FitResult(betas=s.betas, pose=pose, translation=s.transl.copy(), x0=x0, posed=posed.verts,
+    k = model.space.n_components
+    return FitResult(betas=s.betas[:k], pose=pose, translation=s.transl.copy(), x0=x0, posed=posed.verts,
                      fit_chamfer_mm=float(score.chamfer_mm),
                      iterations=n_facing + cfg.coarse_iterations + cfg.fine_iterations,
-                     converged=bool(ok), seconds=0.0, yaw_deg=yaw, message=message)
+                     converged=bool(ok), seconds=0.0, yaw_deg=yaw, message=message,
+                     lengths_m=s.betas[k:] * (model.config.bone_length_sd or 0.0))

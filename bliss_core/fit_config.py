@@ -35,6 +35,9 @@ class FitConfig:
     # region); None: no cap (as rounds recorded before it ran)
     upright_prior_weight: float = 1.0
     shape_prior_weight: float = 0.02  # on whitened betas (units of each component's std)
+    bone_length_sd: float | None = 0.01  # metres: spread of each of the template's length segments
+    # (`TemplateProfile.length_segments`), fitted with the betas beside the space; None: the space alone (as
+    # rounds recorded before it)
     damping: float = 1e-3  # initial Levenberg-Marquardt damping, relative to the diagonal
     tolerance: float = 0.05  # relative energy change in the last iteration that counts as converged
     max_fit_chamfer_mm: float = 25.0  # a fit whose Chamfer exceeds this is flagged as not converged
@@ -56,6 +59,9 @@ class FitConfig:
         if self.retry_chamfer_mm is not None and not (is_number(self.retry_chamfer_mm) and self.retry_chamfer_mm > 0):
             raise ConfigError(f"fit config: retry_chamfer_mm must be > 0 (mm) or null (never refit), got "
                               f"{self.retry_chamfer_mm!r}")
+        if self.bone_length_sd is not None and not (is_number(self.bone_length_sd) and self.bone_length_sd > 0):
+            raise ConfigError(f"fit config: bone_length_sd must be > 0 (metres) or null (the space alone), got "
+                              f"{self.bone_length_sd!r}")
         if self.max_shape_step is not None and not self.max_shape_step > 0:
             raise ConfigError(f"fit config: max_shape_step must be > 0 or null (no cap), got {self.max_shape_step}")
         if not (self.trust_radius[0] >= self.trust_radius[1] > 0):

@@ -1,10 +1,13 @@
 """The body model that g fits (`FitModel`), its state, its evaluation and the parameter update.
 
-The model: X0(beta) = mean + sum_k beta_k sigma_k c_k (whitened betas), posed by LBS with the template's
-skeleton. Only the bones that matter for a scan are optimized (the template profile's `fit_bones`: `FIT_BONES`
-for the body, neck, head and jaw for `anny-head`); every other bone keeps a zero local rotation, so it moves
-rigidly with its nearest optimized ancestor, and its skinning weight is summed into that ancestor's group:
-skinning becomes a (V x G) weight matrix over G groups (20 for the body, 6 for the head).
+The model: X0(beta) = mean + sum_k beta_k sigma_k c_k (whitened betas) + sum_e l_e s L_e, posed by LBS with
+the template's skeleton. L_e (`segment_length_fields`) lengthens segment e of the profile's `length_segments`
+by one metre, s = `FitConfig.bone_length_sd` and l_e its whitened length change: proportions that a space of a
+few registrations does not span (g on the demo's eval scans: 1.89 -> 1.64 cm centred, docs/BENCHMARKS.md).
+Only the bones that matter for a scan are optimized (the template profile's `fit_bones`: `FIT_BONES` for the
+body, neck, head and jaw for `anny-head`); every other bone keeps a zero local rotation, so it moves rigidly with
+its nearest optimized ancestor, and its skinning weight is summed into that ancestor's group: skinning becomes a
+(V x G) weight matrix over G groups (20 for the body, 6 for the head).
 
 A state (`_State`) holds the G bones' local rotations, the root translation and the betas; `_evaluate` poses it.
 Parameter updates of a bone are rotations delta (axis-angle, world axes) about its current posed joint,
@@ -73,19 +76,29 @@ class FitModel:
                 self.in_subtree[a, g] = True
                 a = self.parent[a]
         self.subtree_weights = subtree_sums(self.parent, self.weights.T)  # (G, V): sum of w_g over b's subtree
-        # shape: X0 = mean + basis @ betas, joints likewise (the regressor is linear)
+        # shape: X0 = mean + basis @ betas, joints likewise (the regressor is linear); the betas are the space's
+        # K whitened coefficients, then the profile's segment lengths in units of `bone_length_sd`
         k = s.n_components
         self.basis = (s.components * s.stddev[:, None]).T.reshape(t.n_verts, 3, k)  # (V, 3, K)
+        if self.config.bone_length_sd is not None and self.profile.length_segments:
+            lengths = segment_length_fields(t, s.mean, self.fit_bones, self.weights, self.subtree_weights,
+                                            self.profile.length_segments)
+            self.basis = np.concatenate([self.basis, self.config.bone_length_sd * lengths], axis=2)
         regressor = t.joint_regressor[self.bones]
         self.mean = s.mean  # (V, 3) the shape at betas = 0
         self.joint_mean = np.asarray(regressor @ s.mean)  # (G, 3)
-        self.joint_basis = np.stack([regressor @ self.basis[:, :, i] for i in range(k)], axis=-1)  # (G, 3, K)
+        self.joint_basis = np.stack([regressor @ self.basis[:, :, i] for i in range(self.n_shape)], axis=-1)
         a_pose = t.a_pose[: t.n_joints * 3].reshape(t.n_joints, 3)[self.bones]
         self.a_pose_rot = Rotation.from_rotvec(a_pose).as_matrix()  # (G, 3, 3)
         self.a_pose_aa = a_pose
         self.is_trunk = np.array([b.startswith(self.profile.trunk_prefixes) for b in self.fit_bones])
         self.faces = t.faces
         self.vertex_faces = incidence(t.faces, t.n_verts)
+
+    @property
+    def n_shape(self) -> int:
+        """Shape parameters (betas): the space's K components, then the profile's segment lengths, if fitted."""
+        return self.basis.shape[-1]
 
     def of_vertices(self, index: np.ndarray) -> "FitModel":
         """A shallow copy whose per-vertex arrays hold the vertices `index` only: the energy and its Jacobian
@@ -95,6 +108,27 @@ class FitModel:
         m.subtree_weights = self.subtree_weights[:, index]
         m.faces = m.vertex_faces = None
         return m
+
+
+def segment_length_fields(template: Template, mean: np.ndarray, fit_bones, weights: np.ndarray,
+                          subtree_weights: np.ndarray, segments) -> np.ndarray:
+    """(V, 3, E) canonical displacement per metre of lengthening of each segment (bone b, far joint c) of
+    `segments`, on the shape `mean` (V, 3): along the unit axis a from b's joint p to c, a vertex of b's group
+    moves by its position along the segment, clip((x - p) . a / |c - p|, 0, 1), blended by its weight w_b, and a
+    vertex beyond (b's subtree) by the whole metre. weights (V, G), subtree_weights (G, V): the fit model's
+    grouped skinning weights and their subtree sums."""
+    joints = np.asarray(template.joint_regressor @ mean)  # (J, 3) every joint of the template
+    names = list(template.bone_names)
+    fields = []
+    for bone, far in segments:
+        g = list(fit_bones).index(bone)
+        p, c = joints[names.index(bone)], joints[names.index(far)]
+        length = float(np.linalg.norm(c - p))
+        axis = (c - p) / length
+        along = np.clip((mean - p) @ axis / length, 0.0, 1.0)
+        moved = weights[:, g] * along + (subtree_weights[g] - weights[:, g])  # (V,)
+        fields.append(moved[:, None] * axis)
+    return np.stack(fields, axis=-1)
 
 
 def subtree_sums(parent: np.ndarray, per_group: np.ndarray) -> np.ndarray:
@@ -145,7 +179,7 @@ def incidence(faces: np.ndarray, n_verts: int):
 class _State:
     rot: np.ndarray  # (G, 3, 3) local rotations of the optimized bones
     transl: np.ndarray  # (3,)
-    betas: np.ndarray  # (K,)
+    betas: np.ndarray  # (FitModel.n_shape,): the space's K, then the segment lengths'
 
     def copy(self) -> "_State":
         return _State(self.rot.copy(), self.transl.copy(), self.betas.copy())

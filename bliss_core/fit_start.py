@@ -55,7 +55,7 @@ def _height_betas(m: FitModel, s: _State, height: float, rounds: int = 2) -> np.
 def _initial_state(m: FitModel, scan: np.ndarray, yaw: float, height: float | None = None) -> _State:
     """The A-pose turned by `yaw`, standing on the scan's lowest point, centred on the scan horizontally;
     with `height` (m), shaped to that A-posed height (see `_height_betas`), else the mean body."""
-    k = m.space.n_components
+    k = m.n_shape
     rot = m.a_pose_rot.copy()
     rot[0] = Rotation.from_euler("z", yaw).as_matrix()
     s = _State(rot, np.zeros(3), np.zeros(k))

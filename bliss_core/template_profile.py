@@ -48,6 +48,10 @@ class TemplateProfile:
     #: BlissConfig settings (a partial nested dict) that a workspace of this template starts from; the user's
     #: settings override them (`BlissConfig.coerce(config, template=...)`).
     config_defaults: dict = field(default_factory=dict)
+    #: Segments of the skeleton whose lengths g fits beside the shape space (`FitConfig.bone_length_sd`), each
+    #: (a fitted bone, the joint at its far end): lengthening one moves that joint, and everything beyond it,
+    #: along the segment. A space of a few registrations cannot say every body's proportions.
+    length_segments: tuple[tuple[str, str], ...] = ()
     #: The unit in which the benchmark report prints lengths: "cm" (a body) or "mm" (a head, whose errors are a
     #: few millimetres). Tables keep centimetres (`*_cm` columns) whatever the template.
     report_unit: str = "cm"
@@ -60,7 +64,13 @@ BODY = TemplateProfile(
                "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R"),
     trunk_prefixes=("spine", "neck", "head", "clavicle"), arm_bones=("upperarm01.L", "upperarm01.R"),
     widest_axis="x", scan_height_range_m=(0.5, 2.5), check_standing=True, detect_up_axis=True,
-    description="Anny's body decimated to 6,890 vertices, canonical T-pose (the default)")
+    description="Anny's body decimated to 6,890 vertices, canonical T-pose (the default)",
+    # the spine, neck, shoulders and arms; the legs' and feet's lengths did not help (the soles are never
+    # scanned and pull a foot short), nor the hands' (docs/BENCHMARKS.md, *Proportions*)
+    length_segments=(("spine05", "spine03"), ("spine03", "spine01"), ("spine01", "neck01"), ("neck01", "head"),
+                     ("clavicle.L", "upperarm01.L"), ("clavicle.R", "upperarm01.R"),
+                     ("upperarm01.L", "lowerarm01.L"), ("upperarm01.R", "lowerarm01.R"),
+                     ("lowerarm01.L", "wrist.L"), ("lowerarm01.R", "wrist.R")))
 
 HEAD = TemplateProfile(
     name="anny-head", subject="head",

@@ -11,7 +11,7 @@ from bliss_core.chamfer import ScanIndex
 from bliss_core.errors import ConfigError, ScanError, TemplateError
 from bliss_core.fit import FitConfig, FitModel, project_scan
 from bliss_core.fit_energy import _vertex_rows
-from bliss_core.fit_model import FIT_BONES, _evaluate, _State, subtree_sums
+from bliss_core.fit_model import FIT_BONES, _evaluate, _State, segment_length_fields, subtree_sums
 from bliss_core.fit_start import facing_candidates
 from bliss_core.metrics import v2v_cm
 from bliss_core.scanner import scan_mesh
@@ -52,9 +52,11 @@ def in_space_scan(template, space, seed, scanner):
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_recovers_a_body_of_the_space_from_a_noise_free_scan(template, space, model, seed):
+def test_recovers_a_body_of_the_space_from_a_noise_free_scan(template, space, seed):
+    """A body of the space, fitted with the space alone (the segment lengths beside it off: with them, the default,
+    the same bodies come back at 0.32 / 0.53 / 0.34 cm, the lengths trading with the torso's lean as well)."""
     points, canonical, pose, betas = in_space_scan(template, space, seed, NOISE_FREE)
-    result = project_scan(model, points)
+    result = project_scan(FitModel(template, space, FitConfig(bone_length_sd=None)), points)
     v2v = v2v_cm(result.x0, canonical)
     print(f"seed {seed}: noise-free canonical v2v {v2v:.3f} cm, fit {result.fit_chamfer_mm:.2f} mm, "
           f"{result.seconds:.2f} s")
@@ -96,13 +98,53 @@ def test_result_record_is_consistent(template, space, model):
     assert r.x0.shape == r.posed.shape == (template.n_verts, 3)
     assert r.pose.shape == (template.n_joints * 3 + 3,)
     np.testing.assert_allclose(r.pose[-3:], r.translation)
-    np.testing.assert_allclose(reconstruct(model.space, r.betas), r.x0, atol=1e-9)
+    # X0: the space's shape, its segments lengthened
+    lengths = segment_length_fields(template, space.mean, model.fit_bones, model.weights, model.subtree_weights,
+                                    model.profile.length_segments)
+    assert r.lengths_m.shape == (len(model.profile.length_segments),) and np.abs(r.lengths_m).max() > 0
+    np.testing.assert_allclose(reconstruct(model.space, r.betas) + lengths @ r.lengths_m, r.x0, atol=1e-9)
     # the full-skeleton pose vector reproduces the fit's posed vertices through plain LBS
     posed = skinning.pose_verts(r.x0, r.pose, template.weights, template.joint_regressor, template.parents)
     np.testing.assert_allclose(posed, r.posed, atol=1e-6)
     again = project_scan(model, points, index=ScanIndex(points))
     np.testing.assert_array_equal(again.x0, r.x0)  # deterministic, and a shared scan index changes nothing
     np.testing.assert_array_equal(again.pose, r.pose)
+
+
+LONGER_ARMS_NECK_AND_TORSO = {"measure-upperarm-length-incr": 1.0, "measure-lowerarm-length-incr": -1.0,
+                              "measure-neck-height-incr": 1.0, "torso-scale-vert-incr": 1.0}
+
+
+def test_segment_lengths_fit_proportions_the_space_lacks(template, anny_bodies):
+    """A space of bodies without local changes, and a body with Anny's own length changes (upper arms longer,
+    forearms shorter, a longer neck and torso) that none of them has: g with the segment lengths beside the
+    space fits its canonical shape closer than the space alone."""
+    from bliss_core.anny_body import BodyShapes
+    from bliss_core.metrics import v2v_centred_cm
+    from bliss_core.synth import global_transforms, place_on_floor
+    from bliss_core.template_build import body_component
+
+    shapes = anny_bodies.sample_shapes(30, seed=7, local_change_scale=0.0)
+    space = fit_shape_space(np.stack([template.from_anny @ v for v in anny_bodies.canonical(shapes)["verts"]]), k=11)
+    body = anny_bodies.sample_shapes(1, seed=8, local_change_scale=0.0)
+    changes = body.local_changes.copy()
+    for label, value in LONGER_ARMS_NECK_AND_TORSO.items():
+        changes[0, anny_bodies.local_change_labels.index(label)] = value
+    body = BodyShapes(body.phenotypes, changes)
+    canon = anny_bodies.canonical(body)
+    rng = np.random.default_rng(9)
+    pose = sample_pose(list(template.bone_names), rng)
+    posed = anny_bodies.posed(body, canon["bone_poses"], global_transforms(pose, canon["joints"][0], template.parents))[0]
+    posed = posed + place_on_floor(posed, rng, 0.05)
+    faces = body_component(anny_bodies.canonical(anny_bodies.mean_adult())["verts"][0], anny_bodies.faces)
+    points = scan_mesh(posed, faces, STANDARD, rng).points
+    truth = template.from_anny @ canon["verts"][0]
+    errors = {}
+    for name, sd in (("space alone", None), ("with lengths", FitConfig().bone_length_sd)):
+        result = project_scan(FitModel(template, space, FitConfig(bone_length_sd=sd)), points)
+        errors[name] = v2v_centred_cm(result.x0, truth)
+        print(f"{name}: X0 centred v2v {errors[name]:.3f} cm, fit {result.fit_chamfer_mm:.2f} mm")
+    assert errors["with lengths"] < 0.8 * errors["space alone"]  # measured 1.14 against 2.46 cm
 
 
 def test_a_fit_above_the_retry_level_is_run_again_and_the_better_kept(template, space, model):
@@ -231,7 +273,7 @@ def test_the_energy_at_a_subset_of_the_vertices_is_the_whole_models_at_them(mode
     rows of those vertices."""
     rng = np.random.default_rng(0)
     rot = model.a_pose_rot @ Rotation.from_rotvec(rng.normal(0, 0.1, (len(model.bones), 3))).as_matrix()
-    state = _State(rot, np.array([0.01, 0.02, 0.9]), rng.normal(0, 0.5, model.space.n_components))
+    state = _State(rot, np.array([0.01, 0.02, 0.9]), rng.normal(0, 0.5, model.n_shape))
     posed = _evaluate(model, state)
     index = np.sort(rng.choice(model.template.n_verts, 500, replace=False))
     np.testing.assert_allclose(_vertex_rows(model.of_vertices(index), posed.of_vertices(index)),

@@ -115,14 +115,15 @@ def test_fitting_spaces_to_scans_resumes_from_its_rows(tiny_workspace, template,
     eval_ids = sorted(scans.scan_id[scans.split == "eval"])[:2]
     manual = fit_shape_space(tables.stack_verts(regs.loc[pca_ids, "verts"]).astype(np.float64), k=8)
     generic = fit_shape_space(generic_bodies[0], k=8)
-    cfg = BlissConfig.coerce(dict(k=8, fit=dict(coarse_iterations=10, fine_iterations=4)))
+    # g with the space alone (no segment lengths beside it): then no fit can beat the space's projection
+    cfg = BlissConfig.coerce(dict(k=8, fit=dict(coarse_iterations=10, fine_iterations=4, bone_length_sd=None)))
     path = tmp_path / "fits.parquet"
 
     rows = fit_spaces_to_scans(template, {"manual": manual}, cfg, ws, eval_ids, path)
     assert list(rows["space"]) == ["manual", "manual"] and list(rows["scan_id"]) == eval_ids
     for col in ("v2v_centred_cm", "v2v_centred_pca_cm", "v2p_cm", "posed_v2v_cm", "floor_v2v_centred_cm"):
         assert rows[col].between(0.01, 20).all(), col
-    assert (rows["floor_v2v_centred_cm"] < rows["v2v_centred_pca_cm"]).all()  # no fit beats the projection
+    assert (rows["floor_v2v_centred_cm"] < rows["v2v_centred_pca_cm"]).all()
     stamp = path.stat().st_mtime_ns
 
     # the same request: the stored rows, nothing recomputed or rewritten

@@ -49,8 +49,8 @@ class TemplateProfile:
     #: settings override them (`BlissConfig.coerce(config, template=...)`).
     config_defaults: dict = field(default_factory=dict)
     #: Segments of the skeleton whose lengths g fits beside the shape space (`FitConfig.bone_length_sd`), each
-    #: (a fitted bone, the joint at its far end): lengthening one moves that joint, and everything beyond it,
-    #: along the segment. A space of a few registrations cannot say every body's proportions.
+    #: (a fitted bone, the joint at its far end): lengthening one moves everything that hangs from the bone (its
+    #: subtree) along the segment. A space of a few registrations cannot say every body's proportions.
     length_segments: tuple[tuple[str, str], ...] = ()
     #: The unit in which the benchmark report prints lengths: "cm" (a body) or "mm" (a head, whose errors are a
     #: few millimetres). Tables keep centimetres (`*_cm` columns) whatever the template.

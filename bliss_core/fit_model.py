@@ -81,9 +81,8 @@ class FitModel:
         k = s.n_components
         self.basis = (s.components * s.stddev[:, None]).T.reshape(t.n_verts, 3, k)  # (V, 3, K)
         if self.config.bone_length_sd is not None and self.profile.length_segments:
-            lengths = segment_length_fields(t, s.mean, self.fit_bones, self.weights, self.subtree_weights,
-                                            self.profile.length_segments)
-            self.basis = np.concatenate([self.basis, self.config.bone_length_sd * lengths], axis=2)
+            self.basis = np.concatenate([self.basis, self.config.bone_length_sd * segment_length_fields(self)],
+                                        axis=2)
         regressor = t.joint_regressor[self.bones]
         self.mean = s.mean  # (V, 3) the shape at betas = 0
         self.joint_mean = np.asarray(regressor @ s.mean)  # (G, 3)
@@ -110,23 +109,23 @@ class FitModel:
         return m
 
 
-def segment_length_fields(template: Template, mean: np.ndarray, fit_bones, weights: np.ndarray,
-                          subtree_weights: np.ndarray, segments) -> np.ndarray:
-    """(V, 3, E) canonical displacement per metre of lengthening of each segment (bone b, far joint c) of
-    `segments`, on the shape `mean` (V, 3): along the unit axis a from b's joint p to c, a vertex of b's group
-    moves by its position along the segment, clip((x - p) . a / |c - p|, 0, 1), blended by its weight w_b, and a
-    vertex beyond (b's subtree) by the whole metre. weights (V, G), subtree_weights (G, V): the fit model's
-    grouped skinning weights and their subtree sums."""
-    joints = np.asarray(template.joint_regressor @ mean)  # (J, 3) every joint of the template
-    names = list(template.bone_names)
+def segment_length_fields(m: FitModel) -> np.ndarray:
+    """(V, 3, E) canonical displacement per metre of lengthening of each segment (bone b, far joint c) of the
+    profile's `length_segments`, on the space's mean shape: along the unit axis a from b's joint p to c, a vertex
+    of b's group moves by its position along the segment, clip((x - p) . a / |c - p|, 0, 1), blended by its
+    weight w_b, and a vertex beyond (b's subtree) by the whole metre. Needs the model's grouped skinning weights
+    and their subtree sums (set before its shape basis)."""
+    mean = m.space.mean
+    joints = np.asarray(m.template.joint_regressor @ mean)  # (J, 3) every joint of the template
+    names = list(m.template.bone_names)
     fields = []
-    for bone, far in segments:
-        g = list(fit_bones).index(bone)
+    for bone, far in m.profile.length_segments:
+        g = list(m.fit_bones).index(bone)
         p, c = joints[names.index(bone)], joints[names.index(far)]
         length = float(np.linalg.norm(c - p))
         axis = (c - p) / length
         along = np.clip((mean - p) @ axis / length, 0.0, 1.0)
-        moved = weights[:, g] * along + (subtree_weights[g] - weights[:, g])  # (V,)
+        moved = m.weights[:, g] * along + (m.subtree_weights[g] - m.weights[:, g])  # (V,)
         fields.append(moved[:, None] * axis)
     return np.stack(fields, axis=-1)
 

@@ -65,8 +65,8 @@ BODY = TemplateProfile(
     trunk_prefixes=("spine", "neck", "head", "clavicle"), arm_bones=("upperarm01.L", "upperarm01.R"),
     widest_axis="x", scan_height_range_m=(0.5, 2.5), check_standing=True, detect_up_axis=True,
     description="Anny's body decimated to 6,890 vertices, canonical T-pose (the default)",
-    # the spine, neck, shoulders and arms; the legs' and feet's lengths did not help (the soles are never
-    # scanned and pull a foot short), nor the hands' (docs/BENCHMARKS.md, *Proportions*)
+    # the spine, neck, shoulders and arms; the legs' lengths changed nothing, the feet's made the feet's error
+    # worse (their soles are never scanned), the hands' did not help (docs/BENCHMARKS.md, *Proportions*)
     length_segments=(("spine05", "spine03"), ("spine03", "spine01"), ("spine01", "neck01"), ("neck01", "head"),
                      ("clavicle.L", "upperarm01.L"), ("clavicle.R", "upperarm01.R"),
                      ("upperarm01.L", "lowerarm01.L"), ("upperarm01.R", "lowerarm01.R"),

@@ -99,8 +99,7 @@ def test_result_record_is_consistent(template, space, model):
     assert r.pose.shape == (template.n_joints * 3 + 3,)
     np.testing.assert_allclose(r.pose[-3:], r.translation)
     # X0: the space's shape, its segments lengthened
-    lengths = segment_length_fields(template, space.mean, model.fit_bones, model.weights, model.subtree_weights,
-                                    model.profile.length_segments)
+    lengths = segment_length_fields(model)
     assert r.lengths_m.shape == (len(model.profile.length_segments),) and np.abs(r.lengths_m).max() > 0
     np.testing.assert_allclose(reconstruct(model.space, r.betas) + lengths @ r.lengths_m, r.x0, atol=1e-9)
     # the full-skeleton pose vector reproduces the fit's posed vertices through plain LBS

@@ -71,16 +71,32 @@ class Browser:
     def goto(self, url: str) -> None:
         self.call("Page.navigate", url=url)
 
-    def click(self, element: str, timeout: float = 60.0) -> None:
+    def click(self, element: str, until: str | None = None, timeout: float = 60.0) -> None:
         """Click, as a mouse does (press and release at its centre), the element that the JavaScript expression
         `element` returns, once it is on the page. UIs that act on the press (Radix tabs) see it, which an
-        element.click() from script would not give them."""
-        box = self.wait_for(f"(() => {{ const e = {element}; if (!e) return null;"
-                            " e.scrollIntoView({block: 'center'}); const r = e.getBoundingClientRect();"
-                            " return r.width > 0 && [r.x + r.width / 2, r.y + r.height / 2]; })()", timeout)
-        self.call("Input.dispatchMouseEvent", type="mouseMoved", x=box[0], y=box[1])
-        for kind in ("mousePressed", "mouseReleased"):
-            self.call("Input.dispatchMouseEvent", type=kind, x=box[0], y=box[1], button="left", clickCount=1)
+        element.click() from script would not give them. With `until` (a JavaScript expression), click again
+        until it holds, as a user would: a page still laying itself out can move the element between the
+        measurement and the press."""
+        done = f"({until})" if until else "false"
+        deadline = time.monotonic() + timeout
+        while True:
+            box = self.wait_for(f"(() => {{ if ({done}) return 'done'; const e = {element}; if (!e) return null;"
+                                " e.scrollIntoView({block: 'center'}); const r = e.getBoundingClientRect();"
+                                " return r.width > 0 && [r.x + r.width / 2, r.y + r.height / 2]; })()",
+                                max(deadline - time.monotonic(), 1.0))
+            if box == "done":
+                return
+            self.call("Input.dispatchMouseEvent", type="mouseMoved", x=box[0], y=box[1])
+            for kind in ("mousePressed", "mouseReleased"):
+                self.call("Input.dispatchMouseEvent", type=kind, x=box[0], y=box[1], button="left", clickCount=1)
+            if until is None:
+                return
+            try:
+                self.wait_for(until, min(5.0, max(deadline - time.monotonic(), 0.5)))
+                return
+            except TimeoutError:
+                if time.monotonic() > deadline:
+                    raise
 
     def wait_for(self, expression: str, timeout: float = 60.0):
         """Poll a JavaScript expression until it is truthy; returns its value (TimeoutError otherwise)."""

@@ -204,9 +204,9 @@ TABLE = """(() => { const t = document.querySelector('[data-testid=table-display
 def _open_card(b: Browser, key: str, ui: str) -> None:
     """Click the artifact card `key` of the flow run's Artifacts tab; wait for the artifact's own page."""
     b.click(f"[...document.querySelectorAll('[data-testid=flow-run-artifacts-grid] a')]"
-            f".find(a => a.querySelector('h3').innerText.trim() === '{key}')")
-    b.wait_for(f"location.pathname.startsWith('{ui}/artifacts/artifact/') && "
-               f"document.querySelector('[data-slot=breadcrumb-link]')?.innerText.trim() === '{key}'")
+            f".find(a => a.querySelector('h3').innerText.trim() === '{key}')",
+            until=f"location.pathname.startsWith('{ui}/artifacts/artifact/')")
+    b.wait_for(f"document.querySelector('[data-slot=breadcrumb-link]')?.innerText.trim() === '{key}'")
 
 
 def _back_to_artifacts(b: Browser) -> None:
@@ -239,8 +239,8 @@ def test_ui_shows_the_round_with_its_artifacts(round_one, ops_server, served, tm
         state = b.evaluate("document.querySelector('nav[aria-label=breadcrumb]').parentElement"
                            ".querySelector('[data-slot=badge]').innerText.trim()")
         assert (name, state) == ("round-1", "Completed")
-        b.click("[...document.querySelectorAll('[role=tab]')].find(t => t.innerText.trim() === 'Artifacts')")
-        b.wait_for("new URLSearchParams(location.search).get('tab') === 'Artifacts'")
+        b.click("[...document.querySelectorAll('[role=tab]')].find(t => t.innerText.trim() === 'Artifacts')",
+                until="new URLSearchParams(location.search).get('tab') === 'Artifacts'")
         # the cards render one by one: wait for one card per artifact of the run (as the API counts them), each
         # with its description, the progress at 100 %
         done = f"round 1: scans registered: {ROUND_AT} of {ROUND_AT}"

@@ -175,7 +175,8 @@ class BlissConfig:
         entry, no final fit; without `final_fit.passes`, one pass; without `fit.max_shape_step`, no cap on g's
         shape steps; without `fit.coarse_vertices`, g's coarse stage at every vertex; without
         `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the space alone; without
-        `pca_pairs`, f from R_DEFORM alone."""
+        `fit.fine_shape_prior_scale`, the betas let go in the fine stage like the pose; without `pca_pairs`, f from
+        R_DEFORM alone."""
         data = dict(data)
         data.setdefault("pca_pairs", False)  # f learned from R_DEFORM alone before the setting
         data.setdefault("final_fit", {"enabled": False})
@@ -188,6 +189,7 @@ class BlissConfig:
             data["fit"].setdefault("coarse_vertices", None)  # nor a coarse stage at a subset of the vertices
             data["fit"].setdefault("retry_chamfer_mm", None)  # nor a second fit of a bad one
             data["fit"].setdefault("bone_length_sd", None)  # nor segment lengths beside the space
+            data["fit"].setdefault("fine_shape_prior_scale", None)  # and its fine stage let the betas go too
         return cls.from_dict(data)
 
     @classmethod
@@ -246,6 +248,8 @@ class BlissConfig:
             del data["fit"]["coarse_vertices"]  # and before the coarse stage used a subset of the vertices
         if data["fit"]["bone_length_sd"] is None:
             del data["fit"]["bone_length_sd"]  # and before g fitted segment lengths
+        if data["fit"]["fine_shape_prior_scale"] is None:
+            del data["fit"]["fine_shape_prior_scale"]  # and before the betas' prior held in the fine stage
         data["use_njf"] = data["deformer"] != "none"
         if data["deformer"] in ("none", "njf"):
             del data["deformer"]

@@ -215,8 +215,6 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
     t0 = time.perf_counter()
     cfg = config or FinalFitConfig()
     fit_cfg = model.config
-    fine_cfg = dataclasses.replace(fit_cfg, **{k: getattr(fit_cfg, k) * fit_cfg.fine_prior_scale for k in
-                                               ("pose_prior_weight", "upright_prior_weight", "shape_prior_weight")})
     scan = fit._check_scan(points)
     start = np.asarray(verts, np.float64)
     if solver is None or solver.key != OffsetSolver.key_of(model.faces, len(start), cfg):
@@ -225,10 +223,10 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
     subset = scan[rng.choice(len(scan), min(cfg.points, len(scan)), replace=False)]
     stage = fit_energy._Stage.of_index(subset, index if index is not None else ScanIndex(scan))
     state = _state_of(model, pose, np.zeros(model.n_shape))
-    final, offsets = _fit_pass(model, start, np.zeros_like(start), state, stage, subset, solver, cfg, fine_cfg,
+    final, offsets = _fit_pass(model, start, np.zeros_like(start), state, stage, subset, solver, cfg, fit_cfg,
                                cfg.passes == 1)
     betas = state.betas.copy()
-    held = dataclasses.replace(fine_cfg, shape_prior_weight=fine_cfg.shape_prior_weight * cfg.restart_shape_prior)
+    held = dataclasses.replace(fit_cfg, shape_prior_weight=fit_cfg.shape_prior_weight * cfg.restart_shape_prior)
     for later in range(1, cfg.passes):
         # the same shape, split anew: its projection on the space, and offsets from it
         base = reconstruct(model.space, project(model.space, final))
@@ -245,15 +243,15 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
                           betas=betas, seconds=time.perf_counter() - t0)
 
 
-def _fit_pass(model, base, offsets, state, stage, subset, solver, cfg, fine_cfg, last: bool):
+def _fit_pass(model, base, offsets, state, stage, subset, solver, cfg, fit_cfg, last: bool):
     """One pass of the final fit (module doc) from canonical `base` + `offsets` (V, 3 each) and `state` (updated
-    in place: pose, and betas relative to `base` + `offsets`, held by `fine_cfg`'s shape prior); returns the shape
-    base + D + B beta and the offsets D. A pass that is not the `last` ends with its last offset step (the next
+    in place: pose, and betas relative to `base` + `offsets`, held by the priors of g's fine stage with
+    `fit_cfg`'s weights); returns the shape base + D + B beta and the offsets D. A pass that is not the `last` ends with its last offset step (the next
     pass starts with a pose step)."""
     m = _at_shape(model, base + offsets, cfg.fit_betas)
     for step in range(cfg.alternations + 1):
         if cfg.pose_iterations and (last or step < cfg.alternations):
-            new, _, _, _ = fit._iterate(m, state, stage, [cfg.radius] * cfg.pose_iterations, fine_cfg)
+            new, _, _, _ = fit._iterate(m, state, stage, [cfg.radius] * cfg.pose_iterations, fit_cfg, fine=True)
             state.rot, state.transl, state.betas = new.rot, new.transl, new.betas
         if step == cfg.alternations:
             break
@@ -271,7 +269,7 @@ def _fit_pass(model, base, offsets, state, stage, subset, solver, cfg, fine_cfg,
                 if solve:  # the same correspondences, the vertices where the last solve put them
                     verts_posed = np.einsum("vij,vj->vi", blended, shaped + offsets) + fixed
                 solved = solver.solve(_offset_targets(verts_posed, normals, blended, match, subset, offsets,
-                                                      cfg, fine_cfg))
+                                                      cfg, fit_cfg))
                 offsets = offsets + cfg.relaxation * (solved - offsets)
         m = _at_shape(model, base + offsets, cfg.fit_betas)
     return base + offsets + m.basis @ state.betas, offsets

@@ -69,8 +69,9 @@ def _free_parameters(m: FitModel, rigid: bool) -> np.ndarray:
     return np.r_[0:6]
 
 
-def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid=()):
-    """Levenberg-Marquardt on one stage's scan points, one iteration per trust radius.
+def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid=(), fine: bool = False):
+    """Levenberg-Marquardt on one stage's scan points, one iteration per trust radius, with the fine stage's
+    priors where `fine` (`fit_energy._prior_terms`).
 
     Each iteration linearizes at the current state (correspondences recomputed) and raises the damping until
     a step lowers the energy; rotation steps are capped at `max_rotation_step`. `rigid[i]` true: iteration i
@@ -88,7 +89,7 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
     scan = stage.points
     energy = np.inf
     for i, radius in enumerate(radii):
-        lin = _linearize(m_energy, s, at(posed), match, scan, radius, cfg)
+        lin = _linearize(m_energy, s, at(posed), match, scan, radius, cfg, fine)
         energy = lin.energy
         free = _free_parameters(m, i < len(rigid) and rigid[i])
         h, g = lin.hessian[np.ix_(free, free)], lin.gradient[free]
@@ -105,7 +106,7 @@ def _iterate(m: FitModel, s: _State, stage: _Stage, radii, cfg: FitConfig, rigid
             trial = _apply_step(m, s, posed, step)
             trial_posed = _evaluate(m, trial)
             trial_match = _match(at(trial_posed).verts, stage)
-            trial_energy = _linearize(m_energy, trial, at(trial_posed), trial_match, scan, radius, cfg,
+            trial_energy = _linearize(m_energy, trial, at(trial_posed), trial_match, scan, radius, cfg, fine,
                                       need_jacobian=False).energy
             if trial_energy <= lin.energy:
                 converged = lin.energy - trial_energy < cfg.tolerance * lin.energy
@@ -166,9 +167,7 @@ def _fit(model: FitModel, scan: np.ndarray, index: ScanIndex, cfg: FitConfig) ->
         if best is None or energy < best[1]:
             best = (state, energy)
     s, _, _, _ = _iterate(model, best[0], coarse_stage, coarse_radii, cfg)
-    fine_cfg = dataclasses.replace(cfg, **{k: getattr(cfg, k) * cfg.fine_prior_scale for k in
-                                           ("pose_prior_weight", "upright_prior_weight", "shape_prior_weight")})
-    s, posed, _, converged = _iterate(model, s, _Stage.of_index(fine, index), fine_radii, fine_cfg)
+    s, posed, _, converged = _iterate(model, s, _Stage.of_index(fine, index), fine_radii, cfg, fine=True)
 
     score = chamfer(posed.verts, index)
     ok = converged and score.chamfer_mm <= cfg.max_fit_chamfer_mm

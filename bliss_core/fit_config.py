@@ -28,7 +28,11 @@ class FitConfig:
     pose_prior_deg: float = 12.0  # spread of each limb bone's rotation around the A-pose
     trunk_prior_deg: float = 5.0  # spread for spine, neck, head and clavicles, which vary little
     pose_prior_weight: float = 0.5
-    fine_prior_scale: float = 0.1  # priors are scaled by this in the fine stage (they guide, then let go)
+    fine_prior_scale: float = 0.1  # the pose priors and the segment lengths' are scaled by this in the fine stage
+    # (they guide, then let go)
+    fine_shape_prior_scale: float | None = 1.0  # the betas' prior is scaled by this in the fine stage: held, the
+    # space's coefficients are not traded for the pose, and a larger space gives a better X0 (docs/BENCHMARKS.md,
+    # "A prior that holds"); None: by fine_prior_scale (as rounds recorded before it)
     rigid_iterations: int = 2  # first iterations move only the body as a whole (translation, root rotation)
     max_rotation_step: float = 0.25  # radians: a larger step is scaled down (a trust region on rotations)
     max_shape_step: float | None = 1.0  # whitened units: a longer step of the betas is scaled down (a trust
@@ -62,6 +66,10 @@ class FitConfig:
         if self.bone_length_sd is not None and not (is_number(self.bone_length_sd) and self.bone_length_sd > 0):
             raise ConfigError(f"fit config: bone_length_sd must be > 0 (metres) or null (the space alone), got "
                               f"{self.bone_length_sd!r}")
+        if self.fine_shape_prior_scale is not None and not (is_number(self.fine_shape_prior_scale)
+                                                             and self.fine_shape_prior_scale > 0):
+            raise ConfigError(f"fit config: fine_shape_prior_scale must be > 0 or null (fine_prior_scale), got "
+                              f"{self.fine_shape_prior_scale!r}")
         if self.max_shape_step is not None and not self.max_shape_step > 0:
             raise ConfigError(f"fit config: max_shape_step must be > 0 or null (no cap), got {self.max_shape_step}")
         if not (self.trust_radius[0] >= self.trust_radius[1] > 0):

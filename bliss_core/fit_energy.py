@@ -6,7 +6,8 @@ recomputed every iteration (`_match`; coarse-to-fine subsets of the scan and of 
     the scan (annealed); vertices the scanner could not see (holes) carry no penalty;
   - scan -> model: point-to-plane residuals n_v(s) . (v(s) - s) for scan points, robust (Geman-McClure), which
     tolerates outliers;
-  - priors: local rotations near the A-pose, the root upright, whitened betas near zero.
+  - priors: local rotations near the A-pose, the root upright, whitened betas (and segment lengths) near zero;
+    in the fine stage the pose's and the lengths' let go, the betas' holds (`FitConfig.fine_shape_prior_scale`).
 The Jacobian is taken with respect to the parameter update of `fit_model` (translation, world-axis rotation
 increments about the posed joints, betas).
 """
@@ -60,13 +61,15 @@ def _vertex_rows(m: FitModel, posed: _Posed) -> np.ndarray:
     return rows
 
 
-def _prior_terms(m: FitModel, s: _State, posed: _Posed, cfg: FitConfig):
-    """Prior residuals (R,) and their Jacobian rows (R, n_params)."""
+def _prior_terms(m: FitModel, s: _State, posed: _Posed, cfg: FitConfig, fine: bool):
+    """Prior residuals (R,) and their Jacobian rows (R, n_params). In the fine stage (`fine`) the pose priors and
+    the segment lengths' are scaled by `fine_prior_scale`, the betas' by `fine_shape_prior_scale`."""
     n_groups, k = len(m.bones), len(s.betas)
     n_params = 3 + 3 * n_groups + k
+    let_go = cfg.fine_prior_scale if fine else 1.0
     rows, res = [], []
     # pose prior on bones other than the root: residual = log(R_b) - aa_A (approximate derivative G_parent^T)
-    wp = np.sqrt(cfg.pose_prior_weight) / np.where(m.is_trunk[1:], np.radians(cfg.trunk_prior_deg),
+    wp = np.sqrt(cfg.pose_prior_weight * let_go) / np.where(m.is_trunk[1:], np.radians(cfg.trunk_prior_deg),
                                                    np.radians(cfg.pose_prior_deg))
     aa = _rotation_log(s.rot[1:])
     res.append((wp[:, None] * (aa - m.a_pose_aa[1:])).ravel())
@@ -75,17 +78,20 @@ def _prior_terms(m: FitModel, s: _State, posed: _Posed, cfg: FitConfig):
         jac[3 * (b - 1):3 * b, 3 + 3 * b:6 + 3 * b] = wp[b - 1] * posed.glob_r[m.parent[b]].T
     rows.append(jac)
     # the root stays upright: horizontal components of its rotated up axis
-    wu = np.sqrt(cfg.upright_prior_weight) * 10.0
+    wu = np.sqrt(cfg.upright_prior_weight * let_go) * 10.0
     up = posed.glob_r[0][:, 2]
     res.append(wu * up[:2])
     jac = np.zeros((2, n_params))
     jac[:, 3:6] = wu * (-_skew(up))[:2]  # d(R(delta) up) = delta x up = -[up]_x delta
     rows.append(jac)
-    # betas
-    ws = np.sqrt(cfg.shape_prior_weight)
+    # betas: the space's K coefficients, then the segment lengths (whitened both)
+    ws = np.full(k, cfg.shape_prior_weight * let_go)
+    if fine and cfg.fine_shape_prior_scale is not None:
+        ws[:m.space.n_components] = cfg.shape_prior_weight * cfg.fine_shape_prior_scale
+    ws = np.sqrt(ws)
     res.append(ws * s.betas)
     jac = np.zeros((k, n_params))
-    jac[:, 3 + 3 * n_groups:] = ws * np.eye(k)
+    jac[:, 3 + 3 * n_groups:] = np.diag(ws)
     rows.append(jac)
     return np.concatenate(res), np.concatenate(rows)
 
@@ -140,8 +146,9 @@ def _match(verts: np.ndarray, stage: _Stage) -> _Match:
 
 
 def _linearize(m: FitModel, s: _State, posed: _Posed, match: _Match, scan: np.ndarray, radius: float,
-               cfg: FitConfig, need_jacobian: bool = True) -> _Linearization:
-    """Energy (and Gauss-Newton normal equations) at a state, for scan points `scan` (this stage's subset)."""
+               cfg: FitConfig, fine: bool, need_jacobian: bool = True) -> _Linearization:
+    """Energy (and Gauss-Newton normal equations) at a state, for scan points `scan` (this stage's subset);
+    `fine`: the fine stage's priors (`_prior_terms`)."""
     scale = cfg.residual_scale
     n_verts = len(posed.verts)
     # model -> scan: vertices within the trust radius
@@ -152,7 +159,7 @@ def _linearize(m: FitModel, s: _State, posed: _Posed, match: _Match, scan: np.nd
     nn_s = match.scan_nn
     r_s = np.einsum("ni,ni->n", posed.normals[nn_s], posed.verts[nn_s] - scan) / scale
     w_s = _geman_mcclure_weights(match.scan_dist, cfg.robust_scale * radius) / len(scan)
-    r_p, j_p = _prior_terms(m, s, posed, cfg)
+    r_p, j_p = _prior_terms(m, s, posed, cfg, fine)
     energy = float(w_m @ r_m ** 2 + w_s @ r_s ** 2 + r_p @ r_p)
     if not need_jacobian:
         return _Linearization(energy, None, None)

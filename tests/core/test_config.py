@@ -65,7 +65,8 @@ class TestBlissConfig:
         default settings now include both, and g's coarse stage at a subset of the model's vertices."""
         old = {k: v for k, v in BlissConfig().to_dict().items() if k not in ("final_fit", "pca_pairs")}
         old["fit"] = {k: v for k, v in old["fit"].items()
-                      if k not in ("max_shape_step", "coarse_vertices", "retry_chamfer_mm", "bone_length_sd")}
+                      if k not in ("max_shape_step", "coarse_vertices", "retry_chamfer_mm", "bone_length_sd",
+                                  "fine_shape_prior_scale")}
         assert BlissConfig.recorded(old).digest() == "f688f7f2c375a4a0"
         assert BlissConfig.recorded(dict(old, deformer="none")).digest() == "a16ceb4d8c4ab4af"
         assert BlissConfig.recorded(dict(old, deformer="edge")).digest() == "46aed390207a5e34"
@@ -78,7 +79,7 @@ class TestBlissConfig:
                                                     solves_per_match=4).items()
                               if k not in ("passes", "restart_shape_prior")}
         first["fit"] = {k: v for k, v in first["fit"].items()
-                        if k not in ("coarse_vertices", "retry_chamfer_mm", "bone_length_sd")}
+                        if k not in ("coarse_vertices", "retry_chamfer_mm", "bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(first).digest() == "ce9a0b1516733681"
         assert BlissConfig.recorded(first).fit.coarse_vertices is None
         assert BlissConfig.recorded(first).final_fit.passes == 1
@@ -86,21 +87,29 @@ class TestBlissConfig:
         # default settings had until then
         before_retry = {k: v for k, v in BlissConfig().to_dict().items() if k != "pca_pairs"}
         before_retry["fit"] = {k: v for k, v in before_retry["fit"].items()
-                               if k not in ("retry_chamfer_mm", "bone_length_sd")}
+                               if k not in ("retry_chamfer_mm", "bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(before_retry).digest() == "a004a8bc9070ceb9"
         assert BlissConfig.recorded(before_retry).fit.retry_chamfer_mm is None
         # and a round recorded before f learned from R_PCA's manual registrations too (no `pca_pairs` then)
         before_pca_pairs = {k: v for k, v in BlissConfig().to_dict().items() if k != "pca_pairs"}
-        before_pca_pairs["fit"] = {k: v for k, v in before_pca_pairs["fit"].items() if k != "bone_length_sd"}
+        before_pca_pairs["fit"] = {k: v for k, v in before_pca_pairs["fit"].items()
+                                   if k not in ("bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(before_pca_pairs).digest() == "ce44ffd56f177416"
         assert not BlissConfig.recorded(before_pca_pairs).pca_pairs
         # and a round recorded before g fitted segment lengths beside the space (no `bone_length_sd` then)
         before_lengths = BlissConfig().to_dict()
-        before_lengths["fit"] = {k: v for k, v in before_lengths["fit"].items() if k != "bone_length_sd"}
+        before_lengths["fit"] = {k: v for k, v in before_lengths["fit"].items()
+                                 if k not in ("bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(before_lengths).digest() == "c2ce6296a3aea651"
         assert BlissConfig.recorded(before_lengths).fit.bone_length_sd is None
-        assert BlissConfig(deformer="none").replace(fit=FitConfig(bone_length_sd=None)).digest() == "281422d6efae38a1"
-        assert BlissConfig().digest() == "1937e0154e3fac35"
+        assert BlissConfig(deformer="none").replace(fit=FitConfig(
+            bone_length_sd=None, fine_shape_prior_scale=None)).digest() == "281422d6efae38a1"
+        # and a round recorded before the betas' prior held in g's fine stage (no `fine_shape_prior_scale` then)
+        before_hold = BlissConfig().to_dict()
+        before_hold["fit"] = {k: v for k, v in before_hold["fit"].items() if k != "fine_shape_prior_scale"}
+        assert BlissConfig.recorded(before_hold).digest() == "1937e0154e3fac35"
+        assert BlissConfig.recorded(before_hold).fit.fine_shape_prior_scale is None
+        assert BlissConfig().digest() == "2dbd6a74e123752d"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

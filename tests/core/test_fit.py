@@ -53,10 +53,14 @@ def in_space_scan(template, space, seed, scanner):
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_recovers_a_body_of_the_space_from_a_noise_free_scan(template, space, seed):
-    """A body of the space, fitted with the space alone (the segment lengths beside it off: with them, the default,
-    the same bodies come back at 0.32 / 0.53 / 0.34 cm, the lengths trading with the torso's lean as well)."""
+    """A body of the space, fitted with the space alone and the betas' prior let go in the fine stage (the
+    segment lengths beside the space off, `fine_shape_prior_scale` null). With the defaults the same bodies come
+    back at 0.39 / 0.80 / 0.37 cm (0.32 / 0.53 / 0.34 with the prior let go): the lengths trade with the torso's
+    lean as well, and the betas' prior that holds (a better X0 on bodies outside a space, docs/BENCHMARKS.md)
+    pulls a body of the space toward its mean."""
     points, canonical, pose, betas = in_space_scan(template, space, seed, NOISE_FREE)
-    result = project_scan(FitModel(template, space, FitConfig(bone_length_sd=None)), points)
+    result = project_scan(FitModel(template, space, FitConfig(bone_length_sd=None, fine_shape_prior_scale=None)),
+                          points)
     v2v = v2v_cm(result.x0, canonical)
     print(f"seed {seed}: noise-free canonical v2v {v2v:.3f} cm, fit {result.fit_chamfer_mm:.2f} mm, "
           f"{result.seconds:.2f} s")
@@ -72,7 +76,8 @@ def test_recovers_a_body_of_the_space_from_a_noise_free_scan(template, space, se
 # Weaker trunk and fine-stage priors and a tighter final trust radius: what the issue's 0.3 cm recovery target
 # needs. Not the default: on out-of-space bodies (the small preset) these settings let the pose absorb what the
 # shape space cannot express (median canonical v2v 2.58 -> 2.85 cm, one gross failure; `benchmarks.bm_fit --set`).
-PRECISE = FitConfig(trunk_prior_deg=10.0, fine_prior_scale=0.03, trust_radius=(0.15, 0.01))
+PRECISE = FitConfig(trunk_prior_deg=10.0, fine_prior_scale=0.03, fine_shape_prior_scale=None,
+                    trust_radius=(0.15, 0.01))
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])

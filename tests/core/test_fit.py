@@ -284,3 +284,28 @@ def test_the_energy_at_a_subset_of_the_vertices_is_the_whole_models_at_them(mode
                                _vertex_rows(model, posed)[index], atol=1e-12)
     with pytest.raises(ConfigError, match="coarse_vertices"):
         FitConfig(coarse_vertices=0)
+
+
+def test_the_fine_stage_lets_the_pose_and_the_lengths_go_and_holds_the_betas(model):
+    """In g's fine stage the priors of the pose, of the root's uprightness and of the segment lengths are scaled
+    by `fine_prior_scale`; the betas' by `fine_shape_prior_scale` (1: held; null: let go with the others)."""
+    from bliss_core.fit_energy import _prior_terms
+
+    rng = np.random.default_rng(1)
+    rot = model.a_pose_rot @ Rotation.from_rotvec(rng.normal(0, 0.1, (len(model.bones), 3))).as_matrix()
+    state = _State(rot, np.zeros(3), rng.normal(0, 0.5, model.n_shape))
+    posed = _evaluate(model, state)
+    k, n_pose = model.space.n_components, 3 * (len(model.bones) - 1) + 2
+    assert model.n_shape > k  # the default model fits segment lengths beside the space
+    coarse, _ = _prior_terms(model, state, posed, model.config, fine=False)
+    for scale, betas_scale in ((1.0, 1.0), (None, model.config.fine_prior_scale)):
+        cfg = dataclasses.replace(model.config, fine_shape_prior_scale=scale)
+        fine, rows = _prior_terms(model, state, posed, cfg, fine=True)
+        let_go = np.sqrt(cfg.fine_prior_scale)
+        np.testing.assert_allclose(fine[:n_pose], let_go * coarse[:n_pose])
+        np.testing.assert_allclose(fine[n_pose:n_pose + k], np.sqrt(betas_scale) * coarse[n_pose:n_pose + k])
+        np.testing.assert_allclose(fine[n_pose + k:], let_go * coarse[n_pose + k:])
+        # each residual's Jacobian row: its weight on its own coefficient
+        np.testing.assert_allclose(np.diag(rows[n_pose:, -model.n_shape:]) * state.betas, fine[n_pose:])
+    with pytest.raises(ConfigError, match="fine_shape_prior_scale"):
+        FitConfig(fine_shape_prior_scale=0)

@@ -246,8 +246,8 @@ def final_fit(model: fit.FitModel, verts, pose, points, config: FinalFitConfig |
 def _fit_pass(model, base, offsets, state, stage, subset, solver, cfg, fit_cfg, last: bool):
     """One pass of the final fit (module doc) from canonical `base` + `offsets` (V, 3 each) and `state` (updated
     in place: pose, and betas relative to `base` + `offsets`, held by the priors of g's fine stage with
-    `fit_cfg`'s weights); returns the shape base + D + B beta and the offsets D. A pass that is not the `last` ends with its last offset step (the next
-    pass starts with a pose step)."""
+    `fit_cfg`'s weights); returns the shape base + D + B beta and the offsets D. A pass that is not the `last`
+    ends with its last offset step (the next pass starts with a pose step)."""
     m = _at_shape(model, base + offsets, cfg.fit_betas)
     for step in range(cfg.alternations + 1):
         if cfg.pose_iterations and (last or step < cfg.alternations):

@@ -70,7 +70,7 @@ def _prior_terms(m: FitModel, s: _State, posed: _Posed, cfg: FitConfig, fine: bo
     rows, res = [], []
     # pose prior on bones other than the root: residual = log(R_b) - aa_A (approximate derivative G_parent^T)
     wp = np.sqrt(cfg.pose_prior_weight * let_go) / np.where(m.is_trunk[1:], np.radians(cfg.trunk_prior_deg),
-                                                   np.radians(cfg.pose_prior_deg))
+                                                            np.radians(cfg.pose_prior_deg))
     aa = _rotation_log(s.rot[1:])
     res.append((wp[:, None] * (aa - m.a_pose_aa[1:])).ravel())
     jac = np.zeros((3 * (n_groups - 1), n_params))

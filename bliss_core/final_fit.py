@@ -72,11 +72,13 @@ class FinalFitConfig:
     relaxation: float = 1.6
     """Step of each offset solve towards its solution, (0, 2): above 1 (over-relaxation) speeds up the slow
     build-up of smooth offsets (stretches) over the solves."""
-    passes: int = 2
+    passes: int = 1
     """Fits in sequence. Each after the first goes on from where the last ended, its shape split anew into the
     space's projection of it and offsets D from that projection: D's smoothness and size are then measured from
     a shape of the space, not from the deformer's X' (whose detail the first pass keeps where the scan says
-    nothing), and the betas' steps are held (`restart_shape_prior`)."""
+    nothing), and the betas' steps are held (`restart_shape_prior`). One since g's fine stage holds the betas'
+    prior (`FitConfig.fine_shape_prior_scale`): a second pass then costs accuracy and time (docs/BENCHMARKS.md,
+    "A prior that holds")."""
     restart_shape_prior: float = 30.0
     """Shape prior (on the betas' change) of the passes after the first, relative to g's fine-stage one."""
     fit_betas: bool = True

@@ -81,9 +81,9 @@ HEAD = TemplateProfile(
     widest_axis="y", scan_height_range_m=(0.12, 0.6), check_standing=False, detect_up_axis=False,
     description="Anny's head and neck (4,200 vertices, no eyeballs or tongue), canonical neutral pose",
     # the final fit at a head's scale: its errors are millimetres and its mesh ~3x finer than the body's, so a
-    # 3 mm reach and a stiffer Laplacian; one pass, the pose alone (the coefficients with it let the head slide).
+    # 3 mm reach and a stiffer Laplacian; the pose alone (the coefficients with it let the head slide).
     # At the body's settings it took f's X' from 3.7 to 5.5 mm centred (docs/BENCHMARKS.md, *Heads*)
-    config_defaults={"final_fit": {"radius": 0.003, "laplacian_weight": 10000.0, "fit_betas": False, "passes": 1}},
+    config_defaults={"final_fit": {"radius": 0.003, "laplacian_weight": 10000.0, "fit_betas": False}},
     report_unit="mm")
 
 PROFILES = {p.name: p for p in (BODY, HEAD)}

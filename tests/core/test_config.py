@@ -6,6 +6,7 @@ import pytest
 
 from bliss_core.config import BlissConfig
 from bliss_core.errors import ConfigError
+from bliss_core.final_fit import FinalFitConfig
 from bliss_core.fit_config import FitConfig
 
 
@@ -85,31 +86,36 @@ class TestBlissConfig:
         assert BlissConfig.recorded(first).final_fit.passes == 1
         # and a round recorded before g ran a bad fit again (no `retry_chamfer_mm` then) keeps the digest the
         # default settings had until then
-        before_retry = {k: v for k, v in BlissConfig().to_dict().items() if k != "pca_pairs"}
+        # (rounds recorded from session 9 to 12 ran two passes of the final fit, the default then)
+        two_passes = BlissConfig().replace(final_fit=FinalFitConfig(passes=2)).to_dict()
+        before_retry = {k: v for k, v in two_passes.items() if k != "pca_pairs"}
         before_retry["fit"] = {k: v for k, v in before_retry["fit"].items()
                                if k not in ("retry_chamfer_mm", "bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(before_retry).digest() == "a004a8bc9070ceb9"
         assert BlissConfig.recorded(before_retry).fit.retry_chamfer_mm is None
         # and a round recorded before f learned from R_PCA's manual registrations too (no `pca_pairs` then)
-        before_pca_pairs = {k: v for k, v in BlissConfig().to_dict().items() if k != "pca_pairs"}
+        before_pca_pairs = {k: v for k, v in two_passes.items() if k != "pca_pairs"}
         before_pca_pairs["fit"] = {k: v for k, v in before_pca_pairs["fit"].items()
                                    if k not in ("bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(before_pca_pairs).digest() == "ce44ffd56f177416"
         assert not BlissConfig.recorded(before_pca_pairs).pca_pairs
         # and a round recorded before g fitted segment lengths beside the space (no `bone_length_sd` then)
-        before_lengths = BlissConfig().to_dict()
+        before_lengths = dict(two_passes)
         before_lengths["fit"] = {k: v for k, v in before_lengths["fit"].items()
                                  if k not in ("bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(before_lengths).digest() == "c2ce6296a3aea651"
         assert BlissConfig.recorded(before_lengths).fit.bone_length_sd is None
-        assert BlissConfig(deformer="none").replace(fit=FitConfig(
-            bone_length_sd=None, fine_shape_prior_scale=None)).digest() == "281422d6efae38a1"
+        assert BlissConfig(deformer="none").replace(fit=FitConfig(bone_length_sd=None, fine_shape_prior_scale=None),
+                                                    final_fit=FinalFitConfig(passes=2)).digest() == "281422d6efae38a1"
         # and a round recorded before the betas' prior held in g's fine stage (no `fine_shape_prior_scale` then)
-        before_hold = BlissConfig().to_dict()
+        before_hold = dict(two_passes)
         before_hold["fit"] = {k: v for k, v in before_hold["fit"].items() if k != "fine_shape_prior_scale"}
         assert BlissConfig.recorded(before_hold).digest() == "1937e0154e3fac35"
         assert BlissConfig.recorded(before_hold).fit.fine_shape_prior_scale is None
-        assert BlissConfig().digest() == "2dbd6a74e123752d"
+        # and a round recorded with the betas' prior held and two passes of the final fit (no new setting: the
+        # record says passes = 2)
+        assert BlissConfig.recorded(two_passes).digest() == "2dbd6a74e123752d"
+        assert BlissConfig().final_fit.passes == 1 and BlissConfig().digest() == "eb65017bdadaad88"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

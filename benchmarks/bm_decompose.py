@@ -2,14 +2,17 @@
 
     .venv/bin/python -m benchmarks.bm_decompose [--workspace data/demo] [--scans N] [--split eval] [--no-oracles]
                                                 [--final-from g,f] [--final NAME=VALUE ...] [--fit NAME=VALUE ...]
-                                                [--k K] [--pca-truths N] [--no-f] [--no-pca-pairs] [--json OUT]
+                                                [--njf NAME=VALUE ...]
+                                                [--k K] [--pca-truths N] [--f-truths N] [--no-f] [--no-pca-pairs]
+                                                [--json OUT]
 
 Round 1 conditions: the shape space is a PCA (k = 11) of the `registered_pca` manual registrations, f (pose
 correction + network) is trained exactly as a round does, on the `registered_deform` pairs from g(S) and on the
 space's own scans, each one's X0 from a space of the others (`BlissConfig.pca_pairs`; `--no-pca-pairs`: the
 registered_deform pairs alone), cached under data/benchmarks/decompose/, keyed by its inputs; then the `eval`
 scans are registered. `--k` and `--pca-truths N` (a space of N truths: the registered_pca ones, then
-unregistered ones) measure larger spaces; `--no-f` skips f (and its training). The template and g's and f's
+unregistered ones) measure larger spaces, `--f-truths N` an f with N more pairs (unregistered scans, their
+synthetic truths the targets); `--no-f` skips f (and its training). The template and g's and f's
 settings are the workspace's template's (`--workspace` a head collection: anny-head), and so are the final
 fit's, which runs even where the template turns it off. Per stage:
 
@@ -56,10 +59,11 @@ from bliss_core.workspace import Workspace, load_scan, workspace_template  # noq
 STAGES = ("floor", "g", "f", "final(g)", "final(f)", "pose | true shape", "pose | floor shape")
 
 
-def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None):
+def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids=()):
     """The round's f from the registered_deform pairs (as a round's retrain_deformer), cached by its inputs;
     loo_pca (ids, shapes): also a pair from each of these manual registrations, X0 fitted with the space of
-    the others (leave-one-out)."""
+    the others (leave-one-out); truth_ids: also a pair from each of these scans with its synthetic truth as the
+    target (what more manual registrations would give f)."""
     import pandas as pd
     import torch
 
@@ -72,6 +76,9 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None):
     regs = pd.read_parquet(ws.table_path("registrations"))
     manual = regs[regs.source == "manual"].set_index("scan_id")
     ids = sorted(scans[(scans.split == "registered_deform") & (scans.status == "ok")].scan_id)
+    targets = {i: tables.list_to_verts(manual.loc[i, "verts"]) for i in ids}
+    targets.update({i: load_truth(ws.truth_dir / f"{i}.npz")["canonical_verts"] for i in truth_ids})
+    ids = ids + list(truth_ids)
     code = [hashlib.sha256((PROJECT / "bliss_core" / f"{m}.py").read_bytes()).hexdigest()
             for m in ("njf", "njf_inputs", "njf_network", "pose_correction")]  # f's code changes the model too
     key = hashlib.sha256(json.dumps([fit_model.space.version, cfg.digest(), ids, code]
@@ -83,8 +90,7 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None):
     for scan_id in ids:
         x0, canonical, fit = deform_pair(fit_model, load_scan(ws, scan_id).points)
         if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
-            target = tables.list_to_verts(manual.loc[scan_id, "verts"])
-            samples.append(prepare_sample(system, x0, canonical, target, pose=fit.pose, config=cfg.njf))
+            samples.append(prepare_sample(system, x0, canonical, targets[scan_id], pose=fit.pose, config=cfg.njf))
     if loo_pca:
         from bliss_core.fit import FitModel
         from bliss_core.shape_space import fit_shape_space_without
@@ -123,6 +129,8 @@ def main() -> None:
                    help="override a FinalFitConfig setting (a Python literal), e.g. --final laplacian_weight=10")
     p.add_argument("--fit", action="append", default=[], metavar="NAME=VALUE",
                    help="override a FitConfig setting of g (a Python literal), e.g. --fit tangential_weight=0.1")
+    p.add_argument("--njf", action="append", default=[], metavar="NAME=VALUE",
+                   help="override an NJFConfig setting of f (a Python literal), e.g. --njf epochs=80")
     p.add_argument("--final-from", default="g,f", help="inputs of the final fit: g (X0), f (X'), or both")
     p.add_argument("--k", type=int, help="components of the space (default: the config's k)")
     p.add_argument("--pca-truths", type=int, help="build the space from this many non-eval truths (registered_pca "
@@ -130,6 +138,8 @@ def main() -> None:
     p.add_argument("--no-f", action="store_true", help="skip f (no training); the final fit runs after g")
     p.add_argument("--no-pca-pairs", action="store_true", help="train f on the registered_deform pairs alone "
                    "(not also on the registered_pca scans, each with X0 from a space of the others)")
+    p.add_argument("--f-truths", type=int, default=0, help="also train f on this many unregistered scans (after "
+                   "those --pca-truths takes) with their synthetic truths as targets: what more pairs would give")
     p.add_argument("--json", type=Path, help="also write the per-scan figures here")
     args = p.parse_args()
     import torch
@@ -153,15 +163,18 @@ def main() -> None:
     pca_ids = sorted(scans.scan_id[(scans.split == "registered_pca") & (scans.status == "ok")])
     cfg = BlissConfig.coerce(None if args.k is None else {"k": args.k}, template=template.name)
     fit_overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.fit)}
-    cfg = cfg.replace(fit=dataclasses.replace(cfg.fit, **fit_overrides))
+    njf_overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.njf)}
+    cfg = cfg.replace(fit=dataclasses.replace(cfg.fit, **fit_overrides),
+                      njf=dataclasses.replace(cfg.njf, **njf_overrides))
     final_cfg = dataclasses.replace(cfg.final_fit, enabled=True, **overrides)  # measured even where it is off
     shapes = tables.stack_verts(manual.loc[pca_ids, "verts"]).astype(np.float64)
+    more = sorted(scans.scan_id[(scans.split == "unregistered") & (scans.status == "ok")])
     if args.pca_truths:
-        more = sorted(scans.scan_id[(scans.split == "unregistered") & (scans.status == "ok")])
         extra = [load_truth(ws.truth_dir / f"{i}.npz")["canonical_verts"]
                  for i in more[: args.pca_truths - len(shapes)]]
         shapes = np.concatenate([shapes, np.asarray(extra, np.float64)])[: args.pca_truths]
         pca_ids = list(pca_ids) + more[: len(shapes) - len(pca_ids)]
+    f_ids = [i for i in more if i not in set(pca_ids)][: args.f_truths]
     space = fit_shape_space(shapes, k=cfg.k)
     fit_model = FitModel(template, space, cfg.fit)
     system = poisson.poisson_system(template.verts, template.faces)
@@ -172,9 +185,11 @@ def main() -> None:
         njf_model, how = None, "skipped (--no-f)"
     else:
         njf_model, how = train_f(ws, system, fit_model, cfg, cache,
-                                 (pca_ids, shapes) if cfg.pca_pairs and not args.no_pca_pairs else None)
+                                 (pca_ids, shapes) if cfg.pca_pairs and not args.no_pca_pairs else None,
+                                 f_ids)
     # g and f as a round runs them; the final fit is run here, from either
-    round_model = RoundModel(template, fit_model, NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None),
+    deformer = NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None)
+    round_model = RoundModel(template, fit_model, deformer,
                              None, cfg, "bm_decompose")
     regions = metrics.body_regions(template.bone_names, template.weights)
     solver = OffsetSolver(template.faces, template.n_verts, final_cfg)
@@ -183,7 +198,8 @@ def main() -> None:
           f"final fit {final_cfg}")
 
     rows = []
-    eval_ids = sorted(set(scans.scan_id[(scans.split == args.split) & (scans.status == "ok")]) - set(pca_ids))
+    eval_ids = sorted(set(scans.scan_id[(scans.split == args.split) & (scans.status == "ok")])
+                      - set(pca_ids) - set(f_ids))
     eval_ids = eval_ids[: args.scans]
     for scan_id in eval_ids:
         scan, gt = load_scan(ws, scan_id), load_truth(ws.truth_dir / f"{scan_id}.npz")
@@ -203,6 +219,7 @@ def main() -> None:
         scores["f"] = chamfer(reg.posed, index).chamfer_mm
         seconds["score"] = (time.perf_counter() - t) / 2
         inputs = {"final(g)": (reg.x0, reg.fit_pose), "final(f)": (reg.verts, reg.pose)}
+        finals = {}
         for name, (verts, pose) in inputs.items():
             if name[6:-1] not in args.final_from.split(","):
                 continue
@@ -216,6 +233,10 @@ def main() -> None:
             measure(st, name, out.verts, posed, truth, scan, truth_posed, template.faces, regions)
             scores[name] = chamfer(posed, index).chamfer_mm
             scores[f"{name} offsets"] = 1000 * float(np.sqrt((out.offsets ** 2).sum(axis=1).mean()))
+            scores[f"{name} from X0"] = metrics.v2v_centred_cm(out.verts, reg.x0)  # how far the path moved X0
+            finals[name] = out.verts
+        if len(finals) == 2:  # two fits of one scan that disagree: the scan leaves the shape open
+            scores["final(f) from final(g)"] = metrics.v2v_centred_cm(finals["final(f)"], finals["final(g)"])
         if not args.no_oracles:
             pose_only = FinalFitConfig(alternations=0, pose_iterations=8, fit_betas=False)
             for name, shape in (("pose | true shape", truth), ("pose | floor shape", floor)):
@@ -257,9 +278,13 @@ def main() -> None:
         if s not in rows[0]["scores"]:
             continue
         truth_err = [r["stages"][s]["centred"] for r in rows]
-        for label, key in (("g's fit Chamfer (mm)", "g"), ("RMS of the offsets D (mm)", f"{s} offsets")):
+        for label, key in (("g's fit Chamfer (mm)", "g"), ("RMS of the offsets D (mm)", f"{s} offsets"),
+                           ("its distance from X0 (cm)", f"{s} from X0"),
+                           ("its distance from final(g) (cm)", "final(f) from final(g)")):
+            if key not in rows[0]["scores"] or (s == "final(g)" and key.startswith("final(f)")):
+                continue
             rho = spearmanr([r["scores"][key] for r in rows], truth_err).statistic
-            print(f"  {s:10s} {label:28s} {rho:+.2f}")
+            print(f"  {s:10s} {label:32s} {rho:+.2f}")
     print("\n# seconds per scan (median, one thread)")
     for k in rows[0]["seconds"]:
         print(f"  {k:10s} {np.median([r['seconds'][k] for r in rows]):.3f}")

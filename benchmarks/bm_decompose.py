@@ -90,7 +90,8 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
     for scan_id in ids:
         x0, canonical, fit = deform_pair(fit_model, load_scan(ws, scan_id).points)
         if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
-            samples.append(prepare_sample(system, x0, canonical, targets[scan_id], pose=fit.pose, config=cfg.njf))
+            samples.append(prepare_sample(system, x0, canonical, targets[scan_id], pose=fit.pose,
+                                          space=fit_model.space, config=cfg.njf))
     if loo_pca:
         from bliss_core.fit import FitModel
         from bliss_core.shape_space import fit_shape_space_without
@@ -100,7 +101,8 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
             loo_model = FitModel(fit_model.template, loo_space, cfg.fit)
             x0, canonical, fit = deform_pair(loo_model, load_scan(ws, scan_id).points)
             if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
-                samples.append(prepare_sample(system, x0, canonical, shapes[i], pose=fit.pose, config=cfg.njf))
+                samples.append(prepare_sample(system, x0, canonical, shapes[i], pose=fit.pose,
+                                          space=fit_model.space, config=cfg.njf))
     torch.set_num_threads(1)
     model, _ = njf.train_njf(system, samples, cfg.njf, progress=False)
     njf_checkpoint.save_checkpoint(model, model.config, path)
@@ -188,7 +190,7 @@ def main() -> None:
                                  (pca_ids, shapes) if cfg.pca_pairs and not args.no_pca_pairs else None,
                                  f_ids)
     # g and f as a round runs them; the final fit is run here, from either
-    deformer = NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None)
+    deformer = NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None, space)
     round_model = RoundModel(template, fit_model, deformer,
                              None, cfg, "bm_decompose")
     regions = metrics.body_regions(template.bone_names, template.weights)

@@ -159,7 +159,8 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
             skipped.append(f"{scan_id} ({fit.fit_chamfer_mm:.0f} mm)")
             continue
         target = tables.list_to_verts(manual.loc[scan_id, "verts"])
-        samples.append(njf_inputs.prepare_sample(system, x0, canonical, target, pose=fit.pose, config=config))
+        samples.append(njf_inputs.prepare_sample(system, x0, canonical, target, pose=fit.pose, space=space,
+                                                 config=config))
     prep_s = time.perf_counter() - t0
     model, history = njf.train_njf(system, samples, config, progress=sys.stderr.isatty())
     print(f"real loop: {len(samples)} pairs from g(S) in {prep_s:.0f} s (left out, fit failed: {skipped or 'none'}); "
@@ -174,7 +175,8 @@ def real_loop(workspace: Path, template, system, config, eval_limit: int | None)
               f"over the pairs {history['x0_rmse_cm']:.2f} cm for X0, {history['correction_loo_rmse_cm']:.2f} cm "
               "with the leave-one-out correction")
     # the network's own output: no final fit after it
-    round_model = RoundModel(template, fit_model, NJFDeformer(system, model, None), None, cfg, "bm_njf-real")
+    round_model = RoundModel(template, fit_model, NJFDeformer(system, model, None, space), None, cfg,
+                             "bm_njf-real")
     rows, njf_s = [], []
     for scan_id in ids("eval")[:eval_limit]:
         scan = load_scan(ws, scan_id)

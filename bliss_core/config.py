@@ -176,7 +176,7 @@ class BlissConfig:
         shape steps; without `fit.coarse_vertices`, g's coarse stage at every vertex; without
         `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the space alone; without
         `fit.fine_shape_prior_scale`, the betas let go in the fine stage like the pose; without `pca_pairs`, f from
-        R_DEFORM alone."""
+        R_DEFORM alone; without `njf.correction_shape`, f's pose correction from the pose alone."""
         data = dict(data)
         data.setdefault("pca_pairs", False)  # f learned from R_DEFORM alone before the setting
         data.setdefault("final_fit", {"enabled": False})
@@ -190,6 +190,9 @@ class BlissConfig:
             data["fit"].setdefault("retry_chamfer_mm", None)  # nor a second fit of a bad one
             data["fit"].setdefault("bone_length_sd", None)  # nor segment lengths beside the space
             data["fit"].setdefault("fine_shape_prior_scale", None)  # and its fine stage let the betas go too
+        if isinstance(data.get("njf"), Mapping):
+            data["njf"] = dict(data["njf"])
+            data["njf"].setdefault("correction_shape", False)  # f's correction read the pose alone
         return cls.from_dict(data)
 
     @classmethod
@@ -230,6 +233,8 @@ class BlissConfig:
         data = {k: v for k, v in self.to_dict().items() if k not in RUN_CONTROL_FIELDS}
         data["njf"].pop("threads", None)  # speed only
         data["njf"].pop("device", None)
+        if not data["njf"]["correction_shape"] or not self.trains:
+            del data["njf"]["correction_shape"]  # the pose alone, or no f: as versions before the setting hashed it
         if not data["final_fit"]["enabled"]:
             del data["final_fit"]  # as versions before the final fit hashed it
         elif data["final_fit"]["passes"] == 1:  # one pass: as versions before `passes` hashed it

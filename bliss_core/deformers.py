@@ -25,6 +25,7 @@ from bliss_core import skinning
 if TYPE_CHECKING:
     from bliss_core.njf_network import NJFModel
     from bliss_core.poisson import PoissonSystem
+    from bliss_core.shape_space import ShapeSpace
     from bliss_core.template import Template
 
 __all__ = ["Deformation", "Deformer", "NJFDeformer", "NoDeformer", "NonRigidDeformer", "unpose_scan"]
@@ -73,18 +74,21 @@ class NoDeformer:
 
 @dataclass(frozen=True, eq=False)
 class NJFDeformer:
-    """A trained NJF (`njf_network.NJFModel`) on the template's Poisson system."""
+    """A trained NJF (`njf_network.NJFModel`) on the template's Poisson system; `space`: the round's shape space
+    (its pose correction may read X0's coordinates in it, `NJFConfig.correction_shape`)."""
 
     system: "PoissonSystem"
     model: "NJFModel"
     version: str | None
+    space: "ShapeSpace | None" = None
     name: str = "njf"
 
     def deform(self, template, x0, pose, points) -> Deformation:
         from bliss_core import njf, njf_inputs
 
         canonical = unpose_scan(template, points, x0, pose)
-        sample = njf_inputs.prepare_sample(self.system, x0, canonical, pose=pose, config=self.model.config)
+        sample = njf_inputs.prepare_sample(self.system, x0, canonical, pose=pose, space=self.space,
+                                           config=self.model.config)
         verts = njf.predict(self.model, self.system, [sample])[0]
         # f's pose correction reshapes X0 and moves its centroid by t; the root translation moves back by t, so
         # the body stays where g placed it (a pure shift of X' with it poses to the same mesh: the joints move

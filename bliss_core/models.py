@@ -66,8 +66,9 @@ class RoundModel:
     version: str
 
 
-def make_deformer(config: BlissConfig, template: Template, njf_path: Path | None) -> Deformer:
-    """The deformer `config.deformer` names; "njf" loads its weights from `njf_path` (required)."""
+def make_deformer(config: BlissConfig, template: Template, njf_path: Path | None, space=None) -> Deformer:
+    """The deformer `config.deformer` names; "njf" loads its weights from `njf_path` (required) and works with
+    the round's shape space `space`."""
     if config.deformer == "none":
         return NoDeformer()
     if config.deformer == "njf":
@@ -76,7 +77,8 @@ def make_deformer(config: BlissConfig, template: Template, njf_path: Path | None
         if njf_path is None:
             raise WorkspaceError("the njf deformer needs its trained weights (njf.safetensors); train them first")
         system = poisson.poisson_system(template.verts, template.faces)
-        return NJFDeformer(system, njf_checkpoint.load_checkpoint(njf_path, system), njf_checkpoint_version(njf_path))
+        return NJFDeformer(system, njf_checkpoint.load_checkpoint(njf_path, system), njf_checkpoint_version(njf_path),
+                           space)
     return NonRigidDeformer(config.deformer)
 
 
@@ -85,7 +87,7 @@ def load_round_model(template: Template, pca_path: Path, njf_path: Path | None, 
     from bliss_core.shape_space import load_shape_space
 
     space = load_shape_space(pca_path)
-    deformer = make_deformer(config, template, njf_path)
+    deformer = make_deformer(config, template, njf_path, space)
     solver = OffsetSolver(template.faces, template.n_verts, config.final_fit) if config.final_fit.enabled else None
     return RoundModel(template, FitModel(template, space, config.fit), deformer, solver, config,
                       model_version(space.version, deformer.version, config.digest()))

@@ -11,13 +11,15 @@ X0 exactly (to float64 rounding of the solve). The solve fixes X' up to a transl
 X' gets the centroid of X0, moved by the pose correction:
 
 Pose correction (`fit_pose_correction`): the projection g trades shape for pose (a bent knee for a shorter shin,
-the centroid off by about 1 cm per axis), and that error of X0 follows the fitted pose. A ridge regression
-from the pose's joint rotations (root excluded: it only places the scan) to the per-vertex residual X - X0 is
-fitted in closed form on the training pairs, the residual's shape and its mean (the centroid's shift) each with
-its own ridge weight picked by exact leave-one-out error and kept only where an outer leave-one-out of the whole
-fit beats a zero correction (`fit_pose_correction`), and added to the output: X' = Poisson(P) + mean(X0) +
-C(pose). The network is trained on what the correction leaves, X - C_loo(pose) (each pair's leave-one-out correction, so
-it sees the error a new scan will have). Its effect is measured in docs/BENCHMARKS.md (benchmarks/bm_njf.py --real).
+the centroid off by about 1 cm per axis), and that error of X0 follows the fitted pose, and the shape g found.
+A ridge regression from the pose's joint rotations (root excluded: it only places the scan) and X0's
+coordinates in the round's shape space (`NJFConfig.correction_shape`; `njf_inputs.correction_features`) to the
+per-vertex residual X - X0 is fitted in closed form on the training pairs, the residual's shape and its mean
+(the centroid's shift) each with its own ridge weight picked by exact leave-one-out error and kept only where an
+outer leave-one-out of the whole fit beats a zero correction (`fit_pose_correction`), and added to the output:
+X' = Poisson(P) + mean(X0) + C(pose, X0). The network is trained on what the correction leaves, X - C_loo (each
+pair's leave-one-out correction, so it sees the error a new scan will have). Their effect is measured in
+docs/BENCHMARKS.md (benchmarks/bm_njf.py --real; "What f learns": at round 1 the correction carries f's gain).
 
 Inputs are plain arrays (no dependency on the projection fit g):
 - x0 (V, 3): the canonical PCA fit, metres.

@@ -71,6 +71,11 @@ class NJFConfig:
     in metres the vertex term would be ~1e-3 of the Jacobian term and be ignored)."""
     jacobian_loss_weight: float = 1.0
     """Weight of the tangent-restricted Jacobian L2 (mean over faces of the squared Frobenius norm)."""
+    correction_shape: bool = True
+    """The pose correction reads, beside the fitted pose, X0's coordinates in the round's shape space (g's
+    error follows the shape it found as well as the pose: paper preset, round 1, registration 1.27 -> 1.20 cm
+    centred, demo 1.37 -> 1.36; docs/BENCHMARKS.md, "What f learns"). False: the pose alone (checkpoints
+    written before it)."""
 
     def __post_init__(self):
         positive_ints = ("width", "depth", "code_width", "n_scan_points", "n_shape_points", "n_neighbours",
@@ -99,6 +104,8 @@ class NJFConfig:
             raise ConfigError(f"NJFConfig.lr_final_ratio must be in (0, 1], got {self.lr_final_ratio!r}.")
         if self.threads is not None and (not isinstance(self.threads, (int, np.integer)) or self.threads < 1):
             raise ConfigError(f"NJFConfig.threads must be None or a positive integer, got {self.threads!r}.")
+        if not isinstance(self.correction_shape, bool):
+            raise ConfigError(f"NJFConfig.correction_shape must be true or false, got {self.correction_shape!r}.")
         if self.device not in DEVICES:
             raise ConfigError(f"NJFConfig.device must be one of {DEVICES}, got {self.device!r}.")
 
@@ -113,5 +120,6 @@ class NJFConfig:
         unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ConfigError(f"unknown NJFConfig fields {sorted(unknown)}.")
+        data.setdefault("correction_shape", False)  # written before the correction read the shape
         return cls(**data)
 

@@ -18,8 +18,8 @@ import torch
 from bliss_core import poisson
 from bliss_core.njf_config import NJFConfig
 
-__all__ = ["FACE_FEATURES", "Sample", "face_features", "pose_features", "prepare_sample", "sample_settings",
-           "smoothing_matrix", "topology_digest", "vertex_normals"]
+__all__ = ["FACE_FEATURES", "Sample", "correction_features", "face_features", "pose_features", "prepare_sample",
+           "sample_settings", "smoothing_matrix", "topology_digest", "vertex_normals"]
 
 FACE_FEATURES = 34
 """C: per-face features written by `face_features` (12 of X0's geometry + 22 of scan evidence)."""
@@ -73,8 +73,9 @@ class Sample:
 
     face_features (F, C) float32; shape_points (n_shape_points, 3), scan_points (n_scan_points, 3) float32,
     relative to `centroid`; base_jacobians (F, 3, 3) float64: J(X0); base_tangent (F, 3, 2): J(X0) B;
-    centroid (3,) float64: mean of X0; pose_features (D,) float64: the fitted pose's joint rotations without
-    the root's (D = 0 without a pose). With a target X: target (V, 3) float64 centred, target_tangent
+    centroid (3,) float64: mean of X0; pose_features (D,) float64: the pose correction's inputs
+    (`correction_features`: the fitted pose's joint rotations without the root's, and X0's coordinates in the
+    space; D = 0 without a pose). With a target X: target (V, 3) float64 centred, target_tangent
     (F, 3, 2): J(X) B, residual (V, 3) float64: X - X0; else None. n_neighbours, n_scan_points, n_shape_points, smoothing_steps,
     max_offset_m: the settings the sample was prepared with; topology: digest of the template's faces.
     """
@@ -183,7 +184,19 @@ def pose_features(pose) -> np.ndarray:
     return pose[3:-3].copy()
 
 
-def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=None, *, pose=None,
+def correction_features(pose, x0, space, config: NJFConfig) -> np.ndarray:
+    """(D,) inputs of the pose correction: the fitted pose's joint rotations (`pose_features`), then, when
+    `config.correction_shape`, X0's whitened coordinates in the round's shape space (K,; `space` required)."""
+    if not config.correction_shape:
+        return pose_features(pose)
+    if space is None:
+        raise ValueError("this f's pose correction reads X0's coordinates in the round's shape space: pass space=")
+    from bliss_core.shape_space import project
+
+    return np.concatenate([pose_features(pose), project(space, x0)])
+
+
+def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=None, *, pose=None, space=None,
                    config: NJFConfig | None = None) -> Sample:
     """Precompute one (X0, scan) pair for `train_njf` / `predict`.
 
@@ -191,7 +204,8 @@ def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=Non
     fit. scan_canonical (P, 3): the scan's points un-posed into the canonical frame by the caller
     (`skinning.unpose_points`). target (V, 3) or None: the ground-truth canonical registration X, for
     training. pose (J*3 + 3,) or None: the fitted pose of g(S), input of the pose correction (a model with
-    one needs it). config: the settings of the inputs (n_neighbours, n_scan_points, n_shape_points,
+    one needs it). space: the round's `ShapeSpace`, needed with a pose when `config.correction_shape` (the
+    correction then also reads X0's coordinates in it, `correction_features`). config: the settings of the inputs (n_neighbours, n_scan_points, n_shape_points,
     smoothing_steps, max_offset_m, seed); use the model's config. Raises ValueError on malformed input.
     """
     config = NJFConfig() if config is None else config
@@ -220,7 +234,8 @@ def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=Non
     return Sample(face_features=f32(feats), shape_points=f32(x0[shape_idx] - centroid),
                   scan_points=f32(scan[scan_idx] - centroid), base_jacobians=f64(base),
                   base_tangent=f64(base @ system.frames), centroid=f64(centroid),
-                  pose_features=f64(np.zeros(0) if pose is None else pose_features(pose)), target=tgt,
+                  pose_features=f64(np.zeros(0) if pose is None else correction_features(pose, x0, space, config)),
+                  target=tgt,
                   target_tangent=tgt_tangent, residual=residual, n_neighbours=settings[0], n_scan_points=settings[1],
                   n_shape_points=settings[2], smoothing_steps=settings[3], max_offset_m=settings[4],
                   topology=topology_digest(system))

@@ -1,9 +1,10 @@
-"""The pose correction of f: a ridge regression from the fitted pose's joint rotations (root excluded) to the
-per-vertex residual X - X0, in closed form, in two parts (the residual's shape and its mean), each with its ridge
-weight picked by exact leave-one-out error and kept only where an outer leave-one-out of that choice beats a
-zero correction. See `bliss_core.njf`'s module doc for its role.
+"""The pose correction of f: a ridge regression from the fitted pose's joint rotations (root excluded), and X0's
+coordinates in the round's space (`njf_inputs.correction_features`), to the per-vertex residual X - X0, in closed
+form, in two parts (the residual's shape and its mean), each with its ridge weight picked by exact leave-one-out
+error and kept only where an outer leave-one-out of that choice beats a zero correction. See `bliss_core.njf`'s
+module doc for its role.
 
-Dimension letters: N pairs, D pose features, V vertices, R rank of the solution.
+Dimension letters: N pairs, D pose features (and shape coordinates), V vertices, R rank of the solution.
 """
 
 from __future__ import annotations

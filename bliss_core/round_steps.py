@@ -195,13 +195,17 @@ def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version
                 return old["version"], old.get("history", {}), True
         except Exception:  # noqa: BLE001 - an unreadable checkpoint is retrained
             pass
+    from bliss_core.shape_space import load_shape_space
+
     template = load_template(Path(round_info(ws, number)["template"]["path"]))
     system = poisson.poisson_system(template.verts, template.faces)
+    space = load_shape_space(paths.pca)  # every pair's X0 read in the round's space, the leave-one-out ones too
     samples = []
     for p in used:
         _, arrays = load_npz(Path(p["path"]))
         samples.append(njf_inputs.prepare_sample(system, arrays["x0"], arrays["scan_canonical"],
-                                          target=arrays["target"], pose=arrays["pose"], config=cfg.njf))
+                                                 target=arrays["target"], pose=arrays["pose"], space=space,
+                                                 config=cfg.njf))
     init = njf_checkpoint.load_checkpoint(warm[0], system) if warm else None
     model, hist = njf.train_njf(system, samples, cfg.njf, init_state=init, progress=False)
     njf_checkpoint.save_checkpoint(model, model.config, paths.njf)

@@ -65,6 +65,7 @@ class TestBlissConfig:
         its round.json) ran without it, and without the cap on g's shape steps: it keeps the digest it had; the
         default settings now include both, and g's coarse stage at a subset of the model's vertices."""
         old = {k: v for k, v in BlissConfig().to_dict().items() if k not in ("final_fit", "pca_pairs")}
+        old["njf"] = {k: v for k, v in old["njf"].items() if k != "correction_shape"}
         old["fit"] = {k: v for k, v in old["fit"].items()
                       if k not in ("max_shape_step", "coarse_vertices", "retry_chamfer_mm", "bone_length_sd",
                                   "fine_shape_prior_scale")}
@@ -76,6 +77,7 @@ class TestBlissConfig:
         # a round recorded with the first final fit (one pass of 3 alternations of 4 x 4 solves; no `passes` then)
         # and g's coarse stage at every vertex (no `coarse_vertices` then) keeps its digest too
         first = {k: v for k, v in BlissConfig().to_dict().items() if k != "pca_pairs"}
+        first["njf"] = old["njf"]
         first["final_fit"] = {k: v for k, v in dict(first["final_fit"], alternations=3, offset_iterations=4,
                                                     solves_per_match=4).items()
                               if k not in ("passes", "restart_shape_prior")}
@@ -88,6 +90,7 @@ class TestBlissConfig:
         # default settings had until then
         # (rounds recorded from session 9 to 12 ran two passes of the final fit, the default then)
         two_passes = BlissConfig().replace(final_fit=FinalFitConfig(passes=2)).to_dict()
+        two_passes["njf"] = {k: v for k, v in two_passes["njf"].items() if k != "correction_shape"}
         before_retry = {k: v for k, v in two_passes.items() if k != "pca_pairs"}
         before_retry["fit"] = {k: v for k, v in before_retry["fit"].items()
                                if k not in ("retry_chamfer_mm", "bone_length_sd", "fine_shape_prior_scale")}
@@ -115,7 +118,12 @@ class TestBlissConfig:
         # and a round recorded with the betas' prior held and two passes of the final fit (no new setting: the
         # record says passes = 2)
         assert BlissConfig.recorded(two_passes).digest() == "2dbd6a74e123752d"
-        assert BlissConfig().final_fit.passes == 1 and BlissConfig().digest() == "eb65017bdadaad88"
+        # and a round recorded with one pass and f's correction from the pose alone (no `correction_shape` then)
+        one_pass = dict(two_passes, final_fit=BlissConfig().to_dict()["final_fit"])
+        assert BlissConfig.recorded(one_pass).digest() == "eb65017bdadaad88"
+        assert not BlissConfig.recorded(one_pass).njf.correction_shape
+        assert BlissConfig().final_fit.passes == 1 and BlissConfig().njf.correction_shape
+        assert BlissConfig().digest() == "5d1b741449a2f8c4"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

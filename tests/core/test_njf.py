@@ -466,7 +466,7 @@ def posed_pairs(system: po.PoissonSystem, n: int, n_joints: int = 3):
 
 
 def test_training_fits_the_pose_correction_and_predict_applies_it(sphere, tmp_path):
-    cfg = tiny_config(epochs=1)
+    cfg = tiny_config(epochs=1, correction_shape=False)  # the pose alone (the shape: the next test)
     samples = [njf_inputs.prepare_sample(sphere, x0, scan, target, pose=pose, config=cfg)
                for x0, scan, target, pose in posed_pairs(sphere, 20)]
     model, history = njf.train_njf(sphere, samples, cfg, progress=False)
@@ -485,6 +485,36 @@ def test_training_fits_the_pose_correction_and_predict_applies_it(sphere, tmp_pa
     # a model with a correction needs the pose of each sample
     with pytest.raises(ValueError, match="pose"):
         njf.predict(model, sphere, [njf_inputs.prepare_sample(sphere, x0, scan, config=cfg)])
+
+
+def test_the_correction_reads_x0s_coordinates_in_the_space(sphere):
+    """With `correction_shape` the correction's inputs are the pose and X0's coordinates in the round's space: an
+    error of X0 that follows its shape (here a stretch along z, 3 % of the sphere's radius per unit of X0's
+    first coordinate) is learned, where the pose alone cannot tell it."""
+    from bliss_core.shape_space import fit_shape_space, project
+
+    space = fit_shape_space(np.stack([deformed(sphere.verts, i) for i in range(30)]), k=3)
+    rng = np.random.default_rng(3)
+
+    def pair(i):
+        x0 = deformed(sphere.verts, i)
+        target = x0 + 0.03 * project(space, x0)[0] * sphere.verts * np.array([0.0, 0.0, 1.0])
+        pose = np.concatenate([0.1 * rng.standard_normal(9), rng.standard_normal(3)])
+        return x0, surface_points(target, sphere.faces, 500, i), target, pose
+
+    pairs, (x0, scan, target, pose) = [pair(i) for i in range(20)], pair(40)
+    errors = {}
+    for with_shape in (True, False):
+        cfg = tiny_config(epochs=1, correction_shape=with_shape)
+        model, _ = njf.train_njf(sphere, [njf_inputs.prepare_sample(sphere, *p[:3], pose=p[3], space=space, config=cfg)
+                                          for p in pairs], cfg, progress=False)
+        assert model.n_pose_features == 6 + (3 if with_shape else 0)
+        (pred,) = njf.predict(model, sphere, [njf_inputs.prepare_sample(sphere, x0, scan, pose=pose, space=space,
+                                                                        config=cfg)])
+        errors[with_shape] = np.abs(pred - target).mean() / np.abs(x0 - target).mean()
+    assert errors[True] < 0.3 < 0.7 < errors[False]
+    with pytest.raises(ValueError, match="space"):
+        njf_inputs.prepare_sample(sphere, x0, scan, pose=pose, config=tiny_config())
 
 
 def test_pose_features_drop_root_rotation_and_translation():

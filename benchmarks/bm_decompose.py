@@ -102,7 +102,7 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
             x0, canonical, fit = deform_pair(loo_model, load_scan(ws, scan_id).points)
             if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
                 samples.append(prepare_sample(system, x0, canonical, shapes[i], pose=fit.pose,
-                                          space=fit_model.space, config=cfg.njf))
+                                              space=fit_model.space, config=cfg.njf))
     torch.set_num_threads(1)
     model, _ = njf.train_njf(system, samples, cfg.njf, progress=False)
     njf_checkpoint.save_checkpoint(model, model.config, path)
@@ -191,8 +191,7 @@ def main() -> None:
                                  f_ids)
     # g and f as a round runs them; the final fit is run here, from either
     deformer = NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None, space)
-    round_model = RoundModel(template, fit_model, deformer,
-                             None, cfg, "bm_decompose")
+    round_model = RoundModel(template, fit_model, deformer, None, cfg, "bm_decompose")
     regions = metrics.body_regions(template.bone_names, template.weights)
     solver = OffsetSolver(template.faces, template.n_verts, final_cfg)
     print("# machine:", machine(), "; threads: 1")

@@ -281,8 +281,8 @@ def main() -> None:
         truth_err = [r["stages"][s]["centred"] for r in rows]
         for label, key in (("g's fit Chamfer (mm)", "g"), ("RMS of the offsets D (mm)", f"{s} offsets"),
                            ("its distance from X0 (cm)", f"{s} from X0"),
-                           ("its distance from final(g) (cm)", "final(f) from final(g)")):
-            if key not in rows[0]["scores"] or (s == "final(g)" and key.startswith("final(f)")):
+                           ("its distance from final(g) (cm)", f"{s} from final(g)")):
+            if key not in rows[0]["scores"]:  # the last: final(f) alone, when both fits ran
                 continue
             rho = spearmanr([r["scores"][key] for r in rows], truth_err).statistic
             print(f"  {s:10s} {label:32s} {rho:+.2f}")

@@ -205,8 +205,9 @@ def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=Non
     (`skinning.unpose_points`). target (V, 3) or None: the ground-truth canonical registration X, for
     training. pose (J*3 + 3,) or None: the fitted pose of g(S), input of the pose correction (a model with
     one needs it). space: the round's `ShapeSpace`, needed with a pose when `config.correction_shape` (the
-    correction then also reads X0's coordinates in it, `correction_features`). config: the settings of the inputs (n_neighbours, n_scan_points, n_shape_points,
-    smoothing_steps, max_offset_m, seed); use the model's config. Raises ValueError on malformed input.
+    correction then also reads X0's coordinates in it, `correction_features`). config: the settings of the
+    inputs (n_neighbours, n_scan_points, n_shape_points, smoothing_steps, max_offset_m, seed); use the model's
+    config. Raises ValueError on malformed input.
     """
     config = NJFConfig() if config is None else config
     x0 = _as_verts("x0", x0, system.n_verts)
@@ -235,7 +236,6 @@ def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=Non
                   scan_points=f32(scan[scan_idx] - centroid), base_jacobians=f64(base),
                   base_tangent=f64(base @ system.frames), centroid=f64(centroid),
                   pose_features=f64(np.zeros(0) if pose is None else correction_features(pose, x0, space, config)),
-                  target=tgt,
-                  target_tangent=tgt_tangent, residual=residual, n_neighbours=settings[0], n_scan_points=settings[1],
+                  target=tgt, target_tangent=tgt_tangent, residual=residual, n_neighbours=settings[0], n_scan_points=settings[1],
                   n_shape_points=settings[2], smoothing_steps=settings[3], max_offset_m=settings[4],
                   topology=topology_digest(system))

@@ -6,7 +6,7 @@
 2. f: the round's deformer, X' = f(X0, theta, S) (`deformers`; X' = X0 for PCA only);
 3. the final fit of the registration to the scan (`final_fit`, `refine`): pose, shape coefficients and smooth
    canonical offsets, so that the posed registration X overlays the scan (X = X' when the config turns it off);
-   from X0 as well when the fit from X' ends farther from the scan than g's fit;
+   from X0 as well when the fit from X' ends farther from the scan than g's fit, or X' starts far from it;
 4. pose: X posed with its pose (LBS, joints regressed from X), in the scan's pipeline frame; the final fit
    returns X posed already, and a deformer that poses X' itself (the baselines) keeps its posing when there
    is no final fit;
@@ -88,17 +88,26 @@ def register_points(model: RoundModel, points, index: ScanIndex | None = None) -
                             seconds_final_fit=time.perf_counter() - t2)
 
 
+FAR_START_RATIO = 2.0
+"""`refine` also fits from X0 when f's posed X' is this many times farther from the scan (Chamfer) than g's posed
+X0: the final fit is local, and from such a start it can put the surface back on the scan with the body's
+parts slid along it (paper preset, 90 scans: 2 started that far, and both ended closer to the scan and to the
+truth from X0, posed 2.05 -> 0.91 and 1.37 -> 0.88 cm; none of the demo's 30 did)."""
+
+
 def refine(fit_model: FitModel, verts, pose, points, config, solver, index: ScanIndex, fallback):
     """Stage 3: the final fit from f's X' (`verts`, `pose`). fallback: (X0, g's pose, g's fit Chamfer in mm).
     When the fit from X' ends farther from the scan (Chamfer) than g's fit did, X' was a start it could not
-    recover from (f moved the posed body centimetres off the scan): it runs from X0 with g's pose too, and the
+    recover from (f moved the posed body centimetres off the scan); so it was when posed X' itself is more than
+    `FAR_START_RATIO` times farther from the scan than g's fit. Then it runs from X0 with g's pose too, and the
     closer of the two is kept. Returns a `final_fit.FinalFitResult`."""
     x0, x0_pose, x0_chamfer_mm = fallback
     refined = final_fit(fit_model, verts, pose, points, config, solver, index)
     if verts is x0:  # no deformer: X' is X0
         return refined
     refined_mm = chamfer(refined.posed, index).chamfer_mm
-    if refined_mm <= x0_chamfer_mm:
+    start_mm = chamfer(pose_registration(fit_model.template, verts, pose), index).chamfer_mm
+    if refined_mm <= x0_chamfer_mm and start_mm <= FAR_START_RATIO * x0_chamfer_mm:
         return refined
     from_x0 = final_fit(fit_model, x0, x0_pose, points, config, solver, index)
     return from_x0 if chamfer(from_x0.posed, index).chamfer_mm < refined_mm else refined

@@ -110,6 +110,37 @@ def test_a_start_the_fit_cannot_recover_from_falls_back_to_x0(template, space, m
     assert np.array_equal(good.verts, final_fit(model, shape, pose, points, config, solver, index).verts)
 
 
+def test_a_start_far_from_the_scan_is_fitted_from_x0_too(template, space, model):
+    """`register.refine`: an X' whose posed body is far off the scan (here 10 % too large), from which the fit
+    ends closer to the scan than g's rough X0 was (so the first test of `refine` passes it), is also fitted from
+    X0, and the fit that ends closer to the scan is kept: here the one from X0, nearer the true body."""
+    from bliss_core.chamfer import ScanIndex, chamfer
+    from bliss_core.register import FAR_START_RATIO, refine
+
+    rng = np.random.default_rng(7)
+    betas = rng.normal(0, 0.7, space.n_components)
+    shape = reconstruct(space, betas)
+    posed, pose = posed_body(template, shape, 7)
+    points = scan_of(template, posed, 7)
+    index = ScanIndex(points)
+    x0 = reconstruct(space, betas + np.random.default_rng(107).normal(0, 0.4, space.n_components))  # g's X0
+    x0_mm = chamfer(skinning.pose_verts(x0, pose, template.weights, template.joint_regressor, template.parents),
+                    index).chamfer_mm
+    far = shape.mean(0) + 1.1 * (shape - shape.mean(0))
+    far_mm = chamfer(skinning.pose_verts(far, pose, template.weights, template.joint_regressor, template.parents),
+                     index).chamfer_mm
+    config, solver = FinalFitConfig(), OffsetSolver(template.faces, template.n_verts, FinalFitConfig())
+    alone = final_fit(model, far, pose, points, config, solver, index)
+    from_x0 = final_fit(model, x0, pose, points, config, solver, index)
+    print(f"g's X0 {x0_mm:.1f} mm, X' {far_mm:.1f} mm; fitted from X' {chamfer(alone.posed, index).chamfer_mm:.2f} "
+          f"mm, {v2v_centred_cm(alone.verts, shape):.2f} cm; from X0 {chamfer(from_x0.posed, index).chamfer_mm:.2f}"
+          f" mm, {v2v_centred_cm(from_x0.verts, shape):.2f} cm")
+    assert far_mm > FAR_START_RATIO * x0_mm and chamfer(alone.posed, index).chamfer_mm <= x0_mm
+    kept = refine(model, far, pose, points, config, solver, index, (x0, pose, x0_mm))
+    assert np.array_equal(kept.verts, from_x0.verts)
+    assert v2v_centred_cm(kept.verts, shape) < v2v_centred_cm(alone.verts, shape)
+
+
 def test_leaves_an_unseen_region_near_where_it_was(template, space, model):
     """A hole (the scan points of the head removed) carries no penalty: the head follows the neck smoothly
     but is not pulled onto the shoulders."""

@@ -97,10 +97,10 @@ truth from X0, posed 2.05 -> 0.91 and 1.37 -> 0.88 cm; none of the demo's 30 did
 
 def refine(fit_model: FitModel, verts, pose, points, config, solver, index: ScanIndex, fallback):
     """Stage 3: the final fit from f's X' (`verts`, `pose`). fallback: (X0, g's pose, g's fit Chamfer in mm).
-    When the fit from X' ends farther from the scan (Chamfer) than g's fit did, X' was a start it could not
-    recover from (f moved the posed body centimetres off the scan); so it was when posed X' itself is more than
-    `FAR_START_RATIO` times farther from the scan than g's fit. Then it runs from X0 with g's pose too, and the
-    closer of the two is kept. Returns a `final_fit.FinalFitResult`."""
+    When the fit from X' ends farther from the scan (Chamfer) than g's fit did, or posed X' starts more than
+    `FAR_START_RATIO` times as far from it as g's fit, X' may be a start the fit cannot recover from (f moved the
+    posed body centimetres off the scan): it runs from X0 with g's pose too, and the closer of the two is kept.
+    Returns a `final_fit.FinalFitResult`."""
     x0, x0_pose, x0_chamfer_mm = fallback
     refined = final_fit(fit_model, verts, pose, points, config, solver, index)
     if verts is x0:  # no deformer: X' is X0

@@ -236,6 +236,7 @@ def prepare_sample(system: poisson.PoissonSystem, x0, scan_canonical, target=Non
                   scan_points=f32(scan[scan_idx] - centroid), base_jacobians=f64(base),
                   base_tangent=f64(base @ system.frames), centroid=f64(centroid),
                   pose_features=f64(np.zeros(0) if pose is None else correction_features(pose, x0, space, config)),
-                  target=tgt, target_tangent=tgt_tangent, residual=residual, n_neighbours=settings[0], n_scan_points=settings[1],
-                  n_shape_points=settings[2], smoothing_steps=settings[3], max_offset_m=settings[4],
+                  target=tgt, target_tangent=tgt_tangent, residual=residual, n_neighbours=settings[0],
+                  n_scan_points=settings[1], n_shape_points=settings[2], smoothing_steps=settings[3],
+                  max_offset_m=settings[4],
                   topology=topology_digest(system))

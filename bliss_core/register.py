@@ -106,9 +106,10 @@ def refine(fit_model: FitModel, verts, pose, points, config, solver, index: Scan
     if verts is x0:  # no deformer: X' is X0
         return refined
     refined_mm = chamfer(refined.posed, index).chamfer_mm
-    start_mm = chamfer(pose_registration(fit_model.template, verts, pose), index).chamfer_mm
-    if refined_mm <= x0_chamfer_mm and start_mm <= FAR_START_RATIO * x0_chamfer_mm:
-        return refined
+    if refined_mm <= x0_chamfer_mm:
+        start_mm = chamfer(pose_registration(fit_model.template, verts, pose), index).chamfer_mm
+        if start_mm <= FAR_START_RATIO * x0_chamfer_mm:
+            return refined
     from_x0 = final_fit(fit_model, x0, x0_pose, points, config, solver, index)
     return from_x0 if chamfer(from_x0.posed, index).chamfer_mm < refined_mm else refined
 

@@ -239,7 +239,8 @@ def main() -> None:
         if len(finals) == 2:  # two fits of one scan that disagree: the scan leaves the shape open
             scores["final(f) from final(g)"] = metrics.v2v_centred_cm(finals["final(f)"], finals["final(g)"])
         if not args.no_oracles:
-            pose_only = FinalFitConfig(alternations=0, pose_iterations=8, fit_betas=False)
+            pose_only = FinalFitConfig(alternations=0, pose_iterations=8, first_pose_iterations=None,
+                                       fit_betas=False)
             for name, shape in (("pose | true shape", truth), ("pose | floor shape", floor)):
                 out = final_fit(fit_model, shape, reg.fit_pose, scan.points, pose_only)
                 measure(st, name, shape, pose_registration(template, shape, out.pose), truth, scan, truth_posed,

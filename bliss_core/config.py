@@ -171,18 +171,20 @@ class BlissConfig:
 
     @classmethod
     def recorded(cls, data: Mapping[str, Any]) -> "BlissConfig":
-        """The config a round recorded (round.json), read as the version that wrote it ran: without a `final_fit`
-        entry, no final fit; without `final_fit.passes`, one pass; without `fit.max_shape_step`, no cap on g's
-        shape steps; without `fit.coarse_vertices`, g's coarse stage at every vertex; without
-        `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the space alone; without
-        `fit.fine_shape_prior_scale`, the betas let go in the fine stage like the pose; without `pca_pairs`, f from
-        R_DEFORM alone; without `njf.correction_shape`, f's pose correction from the pose alone."""
+        """The config a round recorded (round.json), read as the version that wrote it ran: without a `final_fit` entry,
+        no final fit; without `final_fit.passes`, one pass; without `final_fit.first_pose_iterations`, a first pose
+        step like the others; without `fit.max_shape_step`, no cap on g's shape steps; without `fit.coarse_vertices`,
+        g's coarse stage at every vertex; without `fit.retry_chamfer_mm`, no second fit of a bad one; without
+        `fit.bone_length_sd`, the space alone; without `fit.fine_shape_prior_scale`, the betas let go in the fine
+        stage like the pose; without `pca_pairs`, f from R_DEFORM alone; without `njf.correction_shape`, f's pose
+        correction from the pose alone."""
         data = dict(data)
         data.setdefault("pca_pairs", False)  # f learned from R_DEFORM alone before the setting
         data.setdefault("final_fit", {"enabled": False})
         if isinstance(data["final_fit"], Mapping):
             data["final_fit"] = dict(data["final_fit"])
             data["final_fit"].setdefault("passes", 1)  # the final fit ran one pass before it had more
+            data["final_fit"].setdefault("first_pose_iterations", None)  # and a first pose step like the others
         if isinstance(data.get("fit"), Mapping):
             data["fit"] = dict(data["fit"])
             data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
@@ -237,8 +239,11 @@ class BlissConfig:
             del data["njf"]["correction_shape"]  # the pose alone, or no f: as versions before the setting hashed it
         if not data["final_fit"]["enabled"]:
             del data["final_fit"]  # as versions before the final fit hashed it
-        elif data["final_fit"]["passes"] == 1:  # one pass: as versions before `passes` hashed it
-            del data["final_fit"]["passes"], data["final_fit"]["restart_shape_prior"]
+        else:
+            if data["final_fit"]["passes"] == 1:  # one pass: as versions before `passes` hashed it
+                del data["final_fit"]["passes"], data["final_fit"]["restart_shape_prior"]
+            if data["final_fit"]["first_pose_iterations"] is None:  # as versions before the setting hashed it
+                del data["final_fit"]["first_pose_iterations"]
         if data["k_max"] is None:
             del data["k_max"]  # k fixed: as versions before a growing space hashed it
         if data["bliss_weight"] == 1:

@@ -11,7 +11,8 @@ It alternates:
 
 1. pose step: a few Levenberg-Marquardt iterations of g's energy (`fit_energy` module doc: robust two-way
    point-to-plane terms, holes carry no penalty, outliers down-weighted; g's priors at their fine-stage
-   strength) over theta and beta, D fixed (`fit._iterate`);
+   strength) over theta and beta, D fixed (`fit._iterate`); the first pose step of a pass runs more
+   iterations (`first_pose_iterations`): g's pose was fitted to X0, not to the shape it now starts from;
 2. offset step, theta fixed and the bones' transforms frozen (so a canonical offset D_v moves its posed vertex
    by exactly B_v D_v, B_v = sum_g w_g(v) R_g): repeated solves of
 
@@ -64,7 +65,12 @@ class FinalFitConfig:
     """Offset steps of each pass, each after a pose step (a last pose step follows the last offset step of the
     last pass)."""
     pose_iterations: int = 2
-    """Levenberg-Marquardt iterations of each pose step."""
+    """Levenberg-Marquardt iterations of each pose step after the first."""
+    first_pose_iterations: int | None = 4
+    """Levenberg-Marquardt iterations of each pass's first pose step, which fits g's pose to a shape it was not
+    fitted to (the deformer's X'). 4 instead of 2: paper preset, round 1, the registration 1.269 -> 1.231 cm
+    centred mean, worst posed 1.39 -> 1.13 cm, +0.09 s a scan (docs/BENCHMARKS.md, "The first pose step of the
+    final fit"); None: `pose_iterations` (as rounds recorded before it)."""
     offset_iterations: int = 3
     """Correspondence searches of each offset step (each followed by `solves_per_match` solves)."""
     solves_per_match: int = 5
@@ -102,6 +108,10 @@ class FinalFitConfig:
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ConfigError(f"final fit config: {name} must be a non-negative integer, got "
                                   f"{getattr(self, name)!r}")
+        if self.first_pose_iterations is not None and (not isinstance(self.first_pose_iterations, int)
+                                                       or self.first_pose_iterations < 0):
+            raise ConfigError(f"final fit config: first_pose_iterations must be a non-negative integer or null "
+                              f"(pose_iterations), got {self.first_pose_iterations!r}")
         if not 0 < self.relaxation < 2:
             raise ConfigError(f"final fit config: relaxation must be in (0, 2), got {self.relaxation!r}")
         for name in ("laplacian_weight", "offset_weight", "radius", "restart_shape_prior"):
@@ -251,9 +261,11 @@ def _fit_pass(model, base, offsets, state, stage, subset, solver, cfg, fit_cfg, 
     `fit_cfg`'s weights); returns the shape base + D + B beta and the offsets D. A pass that is not the `last`
     ends with its last offset step (the next pass starts with a pose step)."""
     m = _at_shape(model, base + offsets, cfg.fit_betas)
+    first = cfg.pose_iterations if cfg.first_pose_iterations is None else cfg.first_pose_iterations
     for step in range(cfg.alternations + 1):
-        if cfg.pose_iterations and (last or step < cfg.alternations):
-            new, _, _, _ = fit._iterate(m, state, stage, [cfg.radius] * cfg.pose_iterations, fit_cfg, fine=True)
+        iterations = first if step == 0 else cfg.pose_iterations
+        if iterations and (last or step < cfg.alternations):
+            new, _, _, _ = fit._iterate(m, state, stage, [cfg.radius] * iterations, fit_cfg, fine=True)
             state.rot, state.transl, state.betas = new.rot, new.transl, new.betas
         if step == cfg.alternations:
             break

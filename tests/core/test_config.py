@@ -80,7 +80,7 @@ class TestBlissConfig:
         first["njf"] = old["njf"]
         first["final_fit"] = {k: v for k, v in dict(first["final_fit"], alternations=3, offset_iterations=4,
                                                     solves_per_match=4).items()
-                              if k not in ("passes", "restart_shape_prior")}
+                              if k not in ("passes", "restart_shape_prior", "first_pose_iterations")}
         first["fit"] = {k: v for k, v in first["fit"].items()
                         if k not in ("coarse_vertices", "retry_chamfer_mm", "bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(first).digest() == "ce9a0b1516733681"
@@ -89,7 +89,8 @@ class TestBlissConfig:
         # and a round recorded before g ran a bad fit again (no `retry_chamfer_mm` then) keeps the digest the
         # default settings had until then
         # (rounds recorded from session 9 to 12 ran two passes of the final fit, the default then)
-        two_passes = BlissConfig().replace(final_fit=FinalFitConfig(passes=2)).to_dict()
+        two_passes = BlissConfig().replace(final_fit=FinalFitConfig(passes=2, first_pose_iterations=None)).to_dict()
+        del two_passes["final_fit"]["first_pose_iterations"]  # rounds recorded before the setting
         two_passes["njf"] = {k: v for k, v in two_passes["njf"].items() if k != "correction_shape"}
         before_retry = {k: v for k, v in two_passes.items() if k != "pca_pairs"}
         before_retry["fit"] = {k: v for k, v in before_retry["fit"].items()
@@ -109,7 +110,8 @@ class TestBlissConfig:
         assert BlissConfig.recorded(before_lengths).digest() == "c2ce6296a3aea651"
         assert BlissConfig.recorded(before_lengths).fit.bone_length_sd is None
         assert BlissConfig(deformer="none").replace(fit=FitConfig(bone_length_sd=None, fine_shape_prior_scale=None),
-                                                    final_fit=FinalFitConfig(passes=2)).digest() == "281422d6efae38a1"
+                                                    final_fit=FinalFitConfig(passes=2, first_pose_iterations=None)
+                                                    ).digest() == "281422d6efae38a1"
         # and a round recorded before the betas' prior held in g's fine stage (no `fine_shape_prior_scale` then)
         before_hold = dict(two_passes)
         before_hold["fit"] = {k: v for k, v in before_hold["fit"].items() if k != "fine_shape_prior_scale"}
@@ -119,11 +121,17 @@ class TestBlissConfig:
         # record says passes = 2)
         assert BlissConfig.recorded(two_passes).digest() == "2dbd6a74e123752d"
         # and a round recorded with one pass and f's correction from the pose alone (no `correction_shape` then)
-        one_pass = dict(two_passes, final_fit=BlissConfig().to_dict()["final_fit"])
+        one_pass = dict(two_passes, final_fit=dict(two_passes["final_fit"], passes=1))
         assert BlissConfig.recorded(one_pass).digest() == "eb65017bdadaad88"
         assert not BlissConfig.recorded(one_pass).njf.correction_shape
         assert BlissConfig().final_fit.passes == 1 and BlissConfig().njf.correction_shape
-        assert BlissConfig().digest() == "5d1b741449a2f8c4"
+        # and a round recorded before the first pose step of the final fit had its own number of iterations
+        # (sessions 13-15: the default settings then) keeps the digest it had
+        same_steps = dict(one_pass, njf=BlissConfig().to_dict()["njf"])
+        assert BlissConfig.recorded(same_steps).digest() == "5d1b741449a2f8c4"
+        assert BlissConfig.recorded(same_steps).final_fit.first_pose_iterations is None
+        assert BlissConfig().final_fit.first_pose_iterations == 4
+        assert BlissConfig().digest() == "d188fd6e4b3ae9f9"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

@@ -205,9 +205,25 @@ def test_a_second_pass_drops_detail_the_scan_does_not_support(template, space, m
         assert np.allclose(result.verts, start + result.offsets + model.basis @ result.betas)
 
 
+def test_the_first_pose_step_runs_its_own_iterations(template, space, model):
+    """The first pose step (the only one without alternations) runs `first_pose_iterations`, or
+    `pose_iterations` when that is None; 0 leaves the start's pose as it was."""
+    shape = reconstruct(space, np.random.default_rng(9).normal(0, 0.7, space.n_components))
+    posed, pose = posed_body(template, shape, 9)
+    start_pose = pose.copy()
+    start_pose[:-3].reshape(-1, 3)[template.bone_index("upperleg01.L")] += [0.1, 0.0, 0.0]  # a bent hip to fix
+    points = scan_of(template, posed, 9)
+    fit = lambda **cfg: final_fit(model, shape, start_pose, points, FinalFitConfig(alternations=0, **cfg))  # noqa
+    three = fit(pose_iterations=1, first_pose_iterations=3)
+    assert np.array_equal(three.pose, fit(pose_iterations=3, first_pose_iterations=None).pose)
+    assert np.allclose(fit(pose_iterations=2, first_pose_iterations=0).pose, start_pose)
+    one = fit(pose_iterations=3, first_pose_iterations=1)
+    assert v2v_cm(three.posed, posed) < v2v_cm(one.posed, posed)
+
+
 @pytest.mark.parametrize("change", [dict(alternations=-1), dict(pose_iterations=1.5), dict(laplacian_weight=0),
                                     dict(radius=-0.01), dict(offset_weight=float("nan")), dict(passes=0),
-                                    dict(restart_shape_prior=0.0)])
+                                    dict(restart_shape_prior=0.0), dict(first_pose_iterations=-1)])
 def test_bad_settings_are_refused(change):
     with pytest.raises(ConfigError):
         FinalFitConfig(**change)

@@ -213,7 +213,10 @@ def test_the_first_pose_step_runs_its_own_iterations(template, space, model):
     start_pose = pose.copy()
     start_pose[:-3].reshape(-1, 3)[template.bone_index("upperleg01.L")] += [0.1, 0.0, 0.0]  # a bent hip to fix
     points = scan_of(template, posed, 9)
-    fit = lambda **cfg: final_fit(model, shape, start_pose, points, FinalFitConfig(alternations=0, **cfg))  # noqa
+
+    def fit(**settings):
+        return final_fit(model, shape, start_pose, points, FinalFitConfig(alternations=0, **settings))
+
     three = fit(pose_iterations=1, first_pose_iterations=3)
     assert np.array_equal(three.pose, fit(pose_iterations=3, first_pose_iterations=None).pose)
     assert np.allclose(fit(pose_iterations=2, first_pose_iterations=0).pose, start_pose)

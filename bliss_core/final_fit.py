@@ -104,14 +104,11 @@ class FinalFitConfig:
             raise ConfigError(f"final fit config: enabled must be true or false, got {self.enabled!r}")
         if not isinstance(self.passes, int) or self.passes < 1:
             raise ConfigError(f"final fit config: passes must be a positive integer, got {self.passes!r}")
-        for name in ("alternations", "pose_iterations", "offset_iterations", "solves_per_match", "points"):
+        counts = ("alternations", "pose_iterations", "offset_iterations", "solves_per_match", "points")
+        for name in counts + (() if self.first_pose_iterations is None else ("first_pose_iterations",)):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ConfigError(f"final fit config: {name} must be a non-negative integer, got "
                                   f"{getattr(self, name)!r}")
-        if self.first_pose_iterations is not None and (not isinstance(self.first_pose_iterations, int)
-                                                       or self.first_pose_iterations < 0):
-            raise ConfigError(f"final fit config: first_pose_iterations must be a non-negative integer or null "
-                              f"(pose_iterations), got {self.first_pose_iterations!r}")
         if not 0 < self.relaxation < 2:
             raise ConfigError(f"final fit config: relaxation must be in (0, 2), got {self.relaxation!r}")
         for name in ("laplacian_weight", "offset_weight", "radius", "restart_shape_prior"):

@@ -50,7 +50,7 @@ import numpy as np  # noqa: E402
 from benchmarks.common import PROJECT, machine  # noqa: E402
 from bliss_core import metrics, tables  # noqa: E402
 from bliss_core.final_fit import FinalFitConfig, OffsetSolver, final_fit  # noqa: E402
-from bliss_core.shape_space import fit_shape_space, project, reconstruct  # noqa: E402
+from bliss_core.shape_space import fit_shape_space, project, reconstruct, widen_shape_space  # noqa: E402
 from bliss_core.synth import load_truth  # noqa: E402
 from bliss_core.template import load_template  # noqa: E402
 from bliss_core.template_build import template_path  # noqa: E402
@@ -63,7 +63,8 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
     """The round's f from the registered_deform pairs (as a round's retrain_deformer), cached by its inputs;
     loo_pca (ids, shapes): also a pair from each of these manual registrations, X0 fitted with the space of
     the others (leave-one-out); truth_ids: also a pair from each of these scans with its synthetic truth as the
-    target (what more manual registrations would give f)."""
+    target (what more manual registrations would give f). Returns (f, how, the targets of those pairs (N, V, 3)
+    whose fit is usable: what the final fit's space is widened by, as a round's R_DEFORM pairs)."""
     import pandas as pd
     import torch
 
@@ -84,14 +85,18 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
     key = hashlib.sha256(json.dumps([fit_model.space.version, cfg.digest(), ids, code]
                                     + ([list(loo_pca[0])] if loo_pca else [])).encode()).hexdigest()[:16]
     path = cache_dir / f"njf-{key}.safetensors"
-    if path.is_file():
-        return njf_checkpoint.load_checkpoint(path, system), f"cached {path.name}"
-    samples = []
+    usable_path = path.with_suffix(".json")  # the registered_deform pairs whose fit g(S) is usable
+    if path.is_file() and usable_path.is_file():
+        usable = json.loads(usable_path.read_text())
+        return (njf_checkpoint.load_checkpoint(path, system), f"cached {path.name}",
+                np.array([targets[i] for i in usable]).reshape(-1, *fit_model.mean.shape))
+    samples, usable = [], []
     for scan_id in ids:
         x0, canonical, fit = deform_pair(fit_model, load_scan(ws, scan_id).points)
         if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
             samples.append(prepare_sample(system, x0, canonical, targets[scan_id], pose=fit.pose,
                                           space=fit_model.space, config=cfg.njf))
+            usable.append(scan_id)
     if loo_pca:
         from bliss_core.fit import FitModel
         from bliss_core.shape_space import fit_shape_space_without
@@ -106,7 +111,9 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
     torch.set_num_threads(1)
     model, _ = njf.train_njf(system, samples, cfg.njf, progress=False)
     njf_checkpoint.save_checkpoint(model, model.config, path)
-    return njf_checkpoint.load_checkpoint(path, system), f"trained on {len(samples)} pairs, saved {path.name}"
+    usable_path.write_text(json.dumps(usable))
+    return (njf_checkpoint.load_checkpoint(path, system), f"trained on {len(samples)} pairs, saved {path.name}",
+            np.array([targets[i] for i in usable]).reshape(-1, *fit_model.mean.shape))
 
 
 def measure(stage_rows: dict, name: str, canonical, posed, truth, scan, truth_posed, faces, regions):
@@ -184,19 +191,22 @@ def main() -> None:
     cache.mkdir(parents=True, exist_ok=True)
     if args.no_f:
         cfg = dataclasses.replace(cfg, deformer="none")
-        njf_model, how = None, "skipped (--no-f)"
+        njf_model, how, deform_targets = None, "skipped (--no-f)", np.zeros((0, *space.mean.shape))
     else:
-        njf_model, how = train_f(ws, system, fit_model, cfg, cache,
-                                 (pca_ids, shapes) if cfg.pca_pairs and not args.no_pca_pairs else None,
-                                 f_ids)
-    # g and f as a round runs them; the final fit is run here, from either
+        njf_model, how, deform_targets = train_f(
+            ws, system, fit_model, cfg, cache, (pca_ids, shapes) if cfg.pca_pairs and not args.no_pca_pairs
+            else None, f_ids)
+    # g and f as a round runs them; the final fit is run here, from either, with the round's final space
     deformer = NoDeformer() if args.no_f else NJFDeformer(system, njf_model, None, space)
     round_model = RoundModel(template, fit_model, deformer, None, cfg, "bm_decompose")
+    n_residual = cfg.replace(final_fit=final_cfg).residual_components
+    final_model = FitModel(template, widen_shape_space(space, deform_targets, n_residual), cfg.fit)
     regions = metrics.body_regions(template.bone_names, template.weights)
     solver = OffsetSolver(template.faces, template.n_verts, final_cfg)
     print("# machine:", machine(), "; threads: 1")
     print(f"# {args.workspace}: PCA k = {cfg.k} of {len(pca_ids)} shapes; f {how}; "
-          f"final fit {final_cfg}")
+          f"final fit {final_cfg}, its space {final_model.space.n_components} components "
+          f"({len(deform_targets)} registered_deform registrations)")
 
     rows = []
     eval_ids = sorted(set(scans.scan_id[(scans.split == args.split) & (scans.status == "ok")])
@@ -225,10 +235,10 @@ def main() -> None:
             if name[6:-1] not in args.final_from.split(","):
                 continue
             if name == "final(f)":  # from X', and from X0 where that ends farther from the scan, as a round does
-                out = refine(fit_model, verts, pose, scan.points, final_cfg, solver, index,
+                out = refine(final_model, verts, pose, scan.points, final_cfg, solver, index,
                              fallback=(reg.x0, reg.fit_pose, reg.fit_chamfer_mm))
             else:
-                out = final_fit(fit_model, verts, pose, scan.points, final_cfg, solver=solver, index=index)
+                out = final_fit(final_model, verts, pose, scan.points, final_cfg, solver=solver, index=index)
             seconds[name] = out.seconds
             posed = pose_registration(template, out.verts, out.pose)
             measure(st, name, out.verts, posed, truth, scan, truth_posed, template.faces, regions)

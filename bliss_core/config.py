@@ -132,6 +132,13 @@ class BlissConfig:
         return self.deformer == "njf"
 
     @property
+    def residual_components(self) -> int:
+        """Directions of R_DEFORM the round's final fit gets beside the space (`FinalFitConfig.residual_components`):
+        only where the final fit runs and moves the shape coefficients, and the round trains a deformer."""
+        ff = self.final_fit
+        return ff.residual_components if ff.enabled and ff.fit_betas and self.trains else 0
+
+    @property
     def workers(self) -> int:
         """Resolved number of parallel workers (max_workers, or the CPU cores)."""
         return self.max_workers or max(1, os.cpu_count() or 1)
@@ -173,11 +180,12 @@ class BlissConfig:
     def recorded(cls, data: Mapping[str, Any]) -> "BlissConfig":
         """The config a round recorded (round.json), read as the version that wrote it ran: without a `final_fit` entry,
         no final fit; without `final_fit.passes`, one pass; without `final_fit.first_pose_iterations`, a first pose
-        step like the others; without `fit.max_shape_step`, no cap on g's shape steps; without `fit.coarse_vertices`,
-        g's coarse stage at every vertex; without `fit.retry_chamfer_mm`, no second fit of a bad one; without
-        `fit.bone_length_sd`, the space alone; without `fit.fine_shape_prior_scale`, the betas let go in the fine
-        stage like the pose; without `pca_pairs`, f from R_DEFORM alone; without `njf.correction_shape`, f's pose
-        correction from the pose alone."""
+        step like the others; without `final_fit.residual_components`, the space alone in its pose steps; without
+        `fit.max_shape_step`, no cap on g's shape steps; without `fit.coarse_vertices`, g's coarse stage at every
+        vertex; without `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the
+        space alone; without `fit.fine_shape_prior_scale`, the betas let go in the fine stage like the pose;
+        without `pca_pairs`, f from R_DEFORM alone; without `njf.correction_shape`, f's pose correction from the
+        pose alone."""
         data = dict(data)
         data.setdefault("pca_pairs", False)  # f learned from R_DEFORM alone before the setting
         data.setdefault("final_fit", {"enabled": False})
@@ -185,6 +193,7 @@ class BlissConfig:
             data["final_fit"] = dict(data["final_fit"])
             data["final_fit"].setdefault("passes", 1)  # the final fit ran one pass before it had more
             data["final_fit"].setdefault("first_pose_iterations", None)  # and a first pose step like the others
+            data["final_fit"].setdefault("residual_components", 0)  # and the space alone in its pose steps
         if isinstance(data.get("fit"), Mapping):
             data["fit"] = dict(data["fit"])
             data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
@@ -244,6 +253,8 @@ class BlissConfig:
                 del data["final_fit"]["passes"], data["final_fit"]["restart_shape_prior"]
             if data["final_fit"]["first_pose_iterations"] is None:  # as versions before the setting hashed it
                 del data["final_fit"]["first_pose_iterations"]
+            if not self.residual_components:  # none used: as versions before the setting hashed it
+                del data["final_fit"]["residual_components"]
         if data["k_max"] is None:
             del data["k_max"]  # k fixed: as versions before a growing space hashed it
         if data["bliss_weight"] == 1:

@@ -5,8 +5,10 @@ after f changed the shape. This stage refines them, in the SMPL+D / coregistrati
 
     X = X' + B beta + D,        posed = LBS(X, theta)
 
-with B beta the whitened shape components of g's model (the round's space and the template's segment lengths,
-`fit_model`: shape freedom while the pose is fitted) and D (V, 3) free per-vertex offsets in the canonical pose.
+with B beta the whitened shape components of the fit model it is given (`fit_model`: shape freedom while the
+pose is fitted; a round's is its space widened by what the space misses of R_DEFORM's registrations,
+`round_steps.widen_final_space`, and the template's segment lengths) and D (V, 3) free per-vertex offsets in
+the canonical pose.
 It alternates:
 
 1. pose step: a few Levenberg-Marquardt iterations of g's energy (`fit_energy` module doc: robust two-way
@@ -89,6 +91,13 @@ class FinalFitConfig:
     """Shape prior (on the betas' change) of the passes after the first, relative to g's fine-stage one."""
     fit_betas: bool = True
     """Let the space's shape coefficients move with the pose (else the pose steps fit only the pose)."""
+    residual_components: int = 32
+    """Components added to the shape coefficients of the pose steps where the round trains a deformer: the
+    principal directions of what the round's space misses of R_DEFORM's manual registrations
+    (`shape_space.widen_shape_space`; at most one per registration), learned with f from the same pairs. Only
+    with `fit_betas`. 32: small preset, round 1, the registration 1.335 -> 1.261 cm centred median (20
+    directions, all there are), paper preset 1.167 -> 1.064 (docs/BENCHMARKS.md, "What the space misses of
+    R_DEFORM"); 0: the space alone (rounds recorded before)."""
     laplacian_weight: float = 300.0
     """w_lap: smoothness of the offsets (larger: offsets vary more slowly over the surface)."""
     offset_weight: float = 0.01
@@ -104,7 +113,8 @@ class FinalFitConfig:
             raise ConfigError(f"final fit config: enabled must be true or false, got {self.enabled!r}")
         if not isinstance(self.passes, int) or self.passes < 1:
             raise ConfigError(f"final fit config: passes must be a positive integer, got {self.passes!r}")
-        counts = ("alternations", "pose_iterations", "offset_iterations", "solves_per_match", "points")
+        counts = ("alternations", "pose_iterations", "offset_iterations", "solves_per_match", "points",
+                  "residual_components")
         for name in counts + (() if self.first_pose_iterations is None else ("first_pose_iterations",)):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ConfigError(f"final fit config: {name} must be a non-negative integer, got "

@@ -38,10 +38,13 @@ def njf_checkpoint_version(path: Path) -> str:
     return digest[:16]
 
 
-def model_version(pca_version: str, deformer_version: str | None, config_digest: str) -> str:
+def model_version(pca_version: str, deformer_version: str | None, config_digest: str,
+                  final_space_version: str | None = None) -> str:
     """The version of a round's registration model: its shape space, trained deformer weights and settings
-    (the "njf-" part names the trained weights, "none" when the deformer has none)."""
-    return f"pca-{pca_version[:12]}.njf-{(deformer_version or 'none')[:12]}.cfg-{config_digest[:12]}"
+    (the "njf-" part names the trained weights, "none" when the deformer has none), and the final fit's
+    shape space where it has its own (a ".fin-" part; rounds without one keep their versions)."""
+    version = f"pca-{pca_version[:12]}.njf-{(deformer_version or 'none')[:12]}.cfg-{config_digest[:12]}"
+    return version + (f".fin-{final_space_version[:12]}" if final_space_version else "")
 
 
 def template_content_digest(template: Template) -> str:
@@ -56,7 +59,8 @@ def template_content_digest(template: Template) -> str:
 @dataclass(frozen=True, eq=False)
 class RoundModel:
     """What registering a scan needs: the template, the fit model of g, the deformer f, the final fit's
-    factorized offset solve (None when the config turns the final fit off), the config and the model version."""
+    factorized offset solve (None when the config turns the final fit off), the config, the model version,
+    and the fit model of the final fit where its shape space is not g's (`round_steps.widen_final_space`)."""
 
     template: Template
     fit_model: FitModel
@@ -64,6 +68,12 @@ class RoundModel:
     offset_solver: OffsetSolver | None
     config: BlissConfig
     version: str
+    final_model: FitModel | None = None
+
+    @property
+    def final_fit_model(self) -> FitModel:
+        """The fit model the final fit refines with: its own, else g's."""
+        return self.final_model or self.fit_model
 
 
 def make_deformer(config: BlissConfig, template: Template, njf_path: Path | None, space=None) -> Deformer:
@@ -82,15 +92,20 @@ def make_deformer(config: BlissConfig, template: Template, njf_path: Path | None
     return NonRigidDeformer(config.deformer)
 
 
-def load_round_model(template: Template, pca_path: Path, njf_path: Path | None, config: BlissConfig) -> RoundModel:
-    """Load a round's shape space (and NJF weights, for the "njf" deformer) for `template`."""
+def load_round_model(template: Template, pca_path: Path, njf_path: Path | None, config: BlissConfig,
+                     final_space_path: Path | None = None) -> RoundModel:
+    """Load a round's shape space (and NJF weights, for the "njf" deformer; and the final fit's shape space,
+    where the round has one) for `template`."""
     from bliss_core.shape_space import load_shape_space
 
     space = load_shape_space(pca_path)
     deformer = make_deformer(config, template, njf_path, space)
     solver = OffsetSolver(template.faces, template.n_verts, config.final_fit) if config.final_fit.enabled else None
+    final_space = load_shape_space(final_space_path) if final_space_path is not None else None
     return RoundModel(template, FitModel(template, space, config.fit), deformer, solver, config,
-                      model_version(space.version, deformer.version, config.digest()))
+                      model_version(space.version, deformer.version, config.digest(),
+                                    final_space.version if final_space else None),
+                      FitModel(template, final_space, config.fit) if final_space else None)
 
 
 class ModelCache:
@@ -169,7 +184,8 @@ class ModelCache:
 
         def load():
             try:
-                model = load_round_model(template, paths.pca, paths.njf if info["njf_version"] else None, config)
+                model = load_round_model(template, paths.pca, paths.njf if info["njf_version"] else None, config,
+                                         paths.final_space if info.get("final_space_version") else None)
             except (OSError, BlissError) as exc:  # a model file of the round missing or damaged
                 raise WorkspaceError(model_files_hint(ws, number, exc)) from None
             if model.version != info["model_version"]:

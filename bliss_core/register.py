@@ -76,8 +76,8 @@ def register_points(model: RoundModel, points, index: ScanIndex | None = None) -
     t2 = time.perf_counter()
     verts, pose, posed = deformed.verts, deformed.pose, deformed.posed
     if model.offset_solver is not None:  # 3. the final fit
-        refined = refine(model.fit_model, verts, pose, points, model.config.final_fit, model.offset_solver, index,
-                         fallback=(fit.x0, fit_pose, fit.fit_chamfer_mm))
+        refined = refine(model.final_fit_model, verts, pose, points, model.config.final_fit, model.offset_solver,
+                         index, fallback=(fit.x0, fit_pose, fit.fit_chamfer_mm))
         verts, pose, posed = refined.verts, refined.pose, refined.posed
     if posed is None:  # 4. pose
         posed = pose_registration(model.template, verts, pose)

@@ -28,6 +28,7 @@ from bliss_core.workspace import check_workspace_template, workspace_template
 from bliss_core.workspace_repair import snapshot_round
 
 __all__ = ["check_plan", "check_registrations", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
+           "widen_final_space",
            "start_round"]
 
 _LOG = logging.getLogger("bliss")
@@ -152,8 +153,9 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
 
 def retrain_deformer(ws, number: int, pairs: Sequence[dict], *, log=None) -> dict:
     """Train the round's deformer where it trains (NJF: f on the usable pairs, X0 = g(S_X).x0 and the
-    un-posed scan -> X, the manual registration; saved as rounds/<n>/njf.safetensors), then record the round's
-    model version in rounds/<n>/model.json. A deformer that trains nothing records only the version."""
+    un-posed scan -> X, the manual registration; saved as rounds/<n>/njf.safetensors, and the final fit's shape
+    space from the same pairs, `widen_final_space`), then record the round's model version in
+    rounds/<n>/model.json. A deformer that trains nothing records only the version."""
     t0 = time.perf_counter()
     log = log or _LOG
     cfg = round_config(ws, number)
@@ -171,11 +173,49 @@ def retrain_deformer(ws, number: int, pairs: Sequence[dict], *, log=None) -> dic
             raise WorkspaceError(f"round {number}: none of the {len(pairs)} registered_deform scans could be "
                                  "fitted, so there is nothing to train the deformation model on; see the log")
         njf_version, history, reused = _train_njf(ws, number, cfg, paths, pca["version"], used, log)
-    version = model_version(pca["version"], njf_version, cfg.digest())
+    final_version = widen_final_space(ws, number, used, log=log) if cfg.residual_components else None
+    version = model_version(pca["version"], njf_version, cfg.digest(), final_version)
     write_json(paths.model, dict(round=number, pca_version=pca["version"], njf_version=njf_version,
-                                 config_digest=cfg.digest(), model_version=version))
+                                 final_space_version=final_version, config_digest=cfg.digest(),
+                                 model_version=version))
     return dict(model_version=version, njf_version=njf_version, n_pairs=len(used), reused=reused,
                 history=history, seconds=time.perf_counter() - t0)
+
+
+def widen_final_space(ws, number: int, pairs: Sequence[dict], *, log=None) -> str:
+    """The final fit's shape space of round `number`: the round's, widened by the principal directions of what
+    it misses of the manual registrations of R_DEFORM among the usable `pairs` (the leave-one-out pairs of
+    R_PCA are in the space already), `config.final_fit.residual_components` at most; saved as
+    rounds/<n>/final_space.npz (reused when its inputs are unchanged). Returns its version."""
+    from bliss_core.shape_space import load_shape_space, save_shape_space, widen_shape_space
+
+    cfg = round_config(ws, number)
+    paths = RoundPaths.of(ws, number)
+    space = load_shape_space(paths.pca)
+    targets = {}
+    for p in pairs:
+        meta, arrays = load_npz(Path(p["path"]))
+        if not meta.get("leave_one_out"):
+            targets[p["scan_id"]] = arrays["target"]
+    ids = sorted(targets)
+    inputs = dict(pca=space.version, ids=sha256_arrays(np.array(ids)),
+                  targets=sha256_arrays(*[targets[i] for i in ids]), components=cfg.residual_components)
+    old = read_json(paths.final_space_info)
+    if old and old.get("inputs") == inputs and paths.final_space.is_file():
+        try:
+            if load_shape_space(paths.final_space).version == old["version"]:
+                return old["version"]
+        except (OSError, ValueError):
+            pass  # unreadable: rebuilt below
+    widened = widen_shape_space(space, np.array([targets[i] for i in ids]).reshape(-1, space.n_verts, 3),
+                                cfg.residual_components)
+    save_shape_space(widened, paths.final_space)
+    write_json(paths.final_space_info, dict(version=widened.version, k=widened.n_components, inputs=inputs,
+                                            path=str(paths.final_space)))
+    (log or _LOG).info(f"round {number}: the final fit's shape space: the round's {space.n_components} components "
+                       f"and {widened.n_components - space.n_components} directions of what they miss of "
+                       f"{len(ids)} R_DEFORM registrations (version {widened.version})")
+    return widened.version
 
 
 def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version: str, used: list, log):

@@ -62,6 +62,15 @@ class RoundPaths:
         return self.dir / "njf.json"
 
     @property
+    def final_space(self) -> Path:
+        """The final fit's shape space: the round's widened by what it misses of R_DEFORM (rounds that train f)."""
+        return self.dir / "final_space.npz"
+
+    @property
+    def final_space_info(self) -> Path:
+        return self.dir / "final_space.json"
+
+    @property
     def model(self) -> Path:
         return self.dir / "model.json"
 

@@ -50,6 +50,7 @@ __all__ = [
     "project",
     "reconstruct",
     "save_shape_space",
+    "widen_shape_space",
 ]
 
 FORMAT_NAME = "bliss-shape-space"
@@ -290,6 +291,38 @@ def fit_shape_space_without(verts, index: int, k: int = 11, weights=None) -> Sha
     keep = np.arange(len(verts)) != index
     return fit_shape_space(np.asarray(verts)[keep].astype(np.float64), k=min(k, int(keep.sum()) - 1),
                            weights=None if weights is None else np.asarray(weights)[keep])
+
+
+def widen_shape_space(space: ShapeSpace, verts, k: int) -> ShapeSpace:
+    """`space` with up to `k` more components after its own: the principal directions of what it misses of
+    registrations `verts` (N, V, 3) it was not fitted on (a round's R_DEFORM, for the final fit).
+
+    Each registration's residual r = x - reconstruct(space, project(space, x)) is orthogonal to the space's
+    components. The SVD of the (N, D) residuals, not centred (their mean is a direction the space misses
+    too), gives the new components and, as their stddev, the residuals' RMS along each, so that whitened
+    coefficients along them have the data's spread. min(k, N, rank of the residuals) components are added;
+    their explained_variance_ratio entries are shares of the registrations' total variance about the space's
+    mean; n_train counts both sets. k = 0 or N = 0 returns `space` itself."""
+    x = np.asarray(verts, np.float64)
+    if x.ndim != 3 or x.shape[1:] != space.mean.shape:
+        raise ConfigError(f"verts must have shape (N, {space.n_verts}, 3) to widen the shape space, got {x.shape}.")
+    if k < 0:
+        raise ConfigError(f"k must be a non-negative number of components, got {k!r}.")
+    if k == 0 or len(x) == 0:
+        return space
+    residuals = (x - reconstruct(space, project(space, x))).reshape(len(x), -1)  # (N, D)
+    _, sing, comps = np.linalg.svd(residuals, full_matrices=False)
+    keep = min(k, int((sing > _RANK_RTOL * sing[0]).sum()) if sing[0] > 0 else 0)
+    if keep == 0:
+        return space
+    total_var = float(((x.reshape(len(x), -1) - space.mean.reshape(-1)) ** 2).sum())
+    return ShapeSpace(
+        mean=space.mean,
+        components=np.concatenate([space.components, comps[:keep]]),
+        stddev=np.concatenate([space.stddev, sing[:keep] / np.sqrt(len(x))]),
+        explained_variance_ratio=np.concatenate([space.explained_variance_ratio, sing[:keep] ** 2 / total_var]),
+        n_train=space.n_train + len(x),
+    )
 
 
 # ----------------------------------------------------------------------------------------------------

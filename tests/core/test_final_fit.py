@@ -13,7 +13,7 @@ from bliss_core.fit import FitModel
 from bliss_core.fit_model import FIT_BONES, vertex_normals
 from bliss_core.metrics import v2v_centred_cm, v2v_cm
 from bliss_core.scanner import ScannerConfig, scan_mesh
-from bliss_core.shape_space import fit_shape_space, reconstruct
+from bliss_core.shape_space import fit_shape_space, project, reconstruct, widen_shape_space
 from bliss_core.synth import sample_pose
 
 SCANNER = ScannerConfig(target_points=30_000, noise_mm=(1.0, 1.0), outlier_uniform_fraction=0.0,
@@ -230,3 +230,26 @@ def test_the_first_pose_step_runs_its_own_iterations(template, space, model):
 def test_bad_settings_are_refused(change):
     with pytest.raises(ConfigError):
         FinalFitConfig(**change)
+
+
+def test_a_space_widened_by_other_bodies_lets_the_fit_find_what_the_space_misses(template, space, model,
+                                                                                anny_bodies):
+    """What a round gives the final fit (`round_steps.widen_final_space`): its space widened by the principal
+    directions of what it misses of other bodies (R_DEFORM's). A body that the widened space holds and the
+    space does not, fitted from its projection on the space: with the widened space the fit comes closer to
+    its canonical shape than it started (centred v2v: along the surface as across it) and than the fit with the
+    space alone (here 0.74 -> 0.63 cm, against 0.92), from the same scan."""
+    canon = anny_bodies.canonical(anny_bodies.sample_shapes(21, seed=78))["verts"]
+    bodies = np.stack([template.from_anny @ v for v in canon])
+    wide = FitModel(template, widen_shape_space(space, bodies[1:], 32))
+    assert wide.space.n_components == space.n_components + 20
+    truth = reconstruct(wide.space, project(wide.space, bodies[0]))  # a new body, as far as 20 others say
+    start = reconstruct(space, project(space, truth))
+    posed, pose = posed_body(template, truth, 11)
+    points = scan_of(template, posed, 11)
+    narrow_fit, wide_fit = (final_fit(m, start, pose, points) for m in (model, wide))
+    errors = [v2v_centred_cm(r.verts, truth) for r in (narrow_fit, wide_fit)]
+    print(f"centred v2v: start {v2v_centred_cm(start, truth):.3f}, the space {errors[0]:.3f}, widened "
+          f"{errors[1]:.3f} cm; posed {v2v_cm(narrow_fit.posed, posed):.3f} / {v2v_cm(wide_fit.posed, posed):.3f}")
+    assert errors[1] < 0.8 * errors[0] and errors[1] < 0.9 * v2v_centred_cm(start, truth)
+    assert v2v_cm(wide_fit.posed, posed) < v2v_cm(narrow_fit.posed, posed)

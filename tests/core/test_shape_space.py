@@ -13,6 +13,7 @@ from bliss_core.shape_space import (
     project,
     reconstruct,
     save_shape_space,
+    widen_shape_space,
 )
 
 # ---- input builders (also used by benchmarks/bm_chamfer.py) -------------------------------------------------
@@ -303,3 +304,31 @@ def test_a_weight_of_two_counts_a_registration_twice():
 def test_bad_weights_are_rejected(weights, match):
     with pytest.raises(ConfigError, match=match):
         fit_shape_space(np.random.default_rng(0).normal(size=(12, 10, 3)), k=3, weights=weights)
+
+
+# ---- widening by what a space misses ----------------------------------------------------------------------
+
+
+def test_widening_adds_what_the_space_misses_of_other_registrations():
+    verts = body_registrations(60, 30, rank=40, seed=4)
+    space = fit_shape_space(verts[:20], k=5)
+    others = verts[20:40]
+    wide = widen_shape_space(space, others, 8)
+    assert wide.n_components == 13 and wide.n_train == 40
+    np.testing.assert_array_equal(wide.components[:5], space.components)  # the space's own come first
+    np.testing.assert_allclose(wide.components @ wide.components.T, np.eye(13), atol=1e-10)
+    # the new directions hold the others' residuals: none of them is farther from the wider space
+    residual = lambda sp, x: np.linalg.norm(x - reconstruct(sp, project(sp, x)), axis=(1, 2))  # noqa: E731
+    assert (residual(wide, others) < residual(space, others) - 1e-6).all()
+    # and carry their spread: the others' whitened coefficients along them have RMS 1 (not centred)
+    betas = project(wide, others)[:, 5:]
+    np.testing.assert_allclose(np.sqrt((betas ** 2).mean(axis=0)), 1.0, rtol=1e-8)
+    # held-out bodies of the same kind are closer to the wider space too (what the final fit relies on)
+    held_out = verts[40:]
+    assert residual(wide, held_out).mean() < residual(space, held_out).mean()
+    # at most one direction per registration; none asked, or none given: the space itself
+    assert widen_shape_space(space, others[:3], 8).n_components == 8
+    assert widen_shape_space(space, others, 0) is space
+    assert widen_shape_space(space, others[:0], 8) is space
+    with pytest.raises(ConfigError, match="shape"):
+        widen_shape_space(space, others[:, :10], 8)

@@ -10,7 +10,7 @@ import trimesh
 from bliss_core import tables
 from bliss_core.errors import ConfigError
 from bliss_core.config import BlissConfig
-from bliss_core.round_store import RoundPaths, load_candidate
+from bliss_core.round_store import RoundPaths, load_candidate, read_json
 from bliss_core.tables import EVALUATIONS, REGISTER_OUTPUT
 from tasks import (commit_round, compute_threshold, evaluate_scan, prepare_pair, prune_scan, rebuild_pca,
                    register_file, register_scan, retrain_deformer, score_scan, start_round)
@@ -224,6 +224,18 @@ def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_fi
     assert model["model_version"].startswith("pca-") and "njf-none" not in model["model_version"]
     again = retrain_deformer.fn(str(ws), 1, pairs)
     assert again["reused"] and again["model_version"] == model["model_version"]
+    # the final fit's space: the round's 8 components and one direction per pair of what they miss of its target
+    from bliss_core.models import ModelCache
+    from bliss_core.workspace import Workspace
+
+    paths = RoundPaths.of(Workspace.open(ws), 1)
+    info = read_json(paths.final_space_info)
+    assert info["k"] == 10 and model["model_version"].endswith(f".fin-{info['version'][:12]}")
+    stamp = paths.final_space.stat().st_mtime_ns
+    assert retrain_deformer.fn(str(ws), 1, pairs)["model_version"] == model["model_version"]
+    assert paths.final_space.stat().st_mtime_ns == stamp  # reused, not rebuilt
+    round_model = ModelCache().round_model(Workspace.open(ws), 1)
+    assert round_model.final_fit_model.space.n_components == 10 and round_model.fit_model.space.n_components == 8
     reg = register_scan.fn(str(ws), 1, plan["pending"][0])
     _, arrays = load_candidate(reg["path"])
     assert not np.array_equal(arrays["verts"], arrays["x0"])  # X' = f(X0, S), not X0
@@ -257,6 +269,8 @@ def test_a_pair_from_r_pca_is_fitted_with_a_space_that_has_not_seen_it(tiny_work
     # f trains on the R_DEFORM pairs and these
     model = retrain_deformer.fn(str(ws), 1, [prepare_pair.fn(str(ws), 1, plan["r_deform"][0]), pair])
     assert model["n_pairs"] == 2
+    # and the final fit's space is widened by the R_DEFORM one alone: the space holds the other already
+    assert read_json(RoundPaths.of(Workspace.open(ws), 1).final_space_info)["k"] == 9
 
 
 def test_a_failed_fit_is_never_accepted():

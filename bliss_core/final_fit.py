@@ -96,7 +96,7 @@ class FinalFitConfig:
     principal directions of what the round's space misses of R_DEFORM's manual registrations
     (`shape_space.widen_shape_space`; at most one per registration), learned with f from the same pairs. Only
     with `fit_betas`. 32: round-1 conditions, the registration's centred median 1.34 -> 1.26 cm on the small
-    preset (19 directions, all there are), 1.17 -> 1.06 on the paper preset (docs/BENCHMARKS.md, "What the
+    preset (20 directions, all there are), 1.17 -> 1.06 on the paper preset (docs/BENCHMARKS.md, "What the
     space misses of R_DEFORM"); 0: the space alone (rounds recorded before)."""
     laplacian_weight: float = 300.0
     """w_lap: smoothness of the offsets (larger: offsets vary more slowly over the surface)."""

@@ -22,9 +22,11 @@ fit's, which runs even where the template turns it off. Per stage:
 - oracles: a pose-only fit given the true canonical shape, and given the floor shape (same optimizer).
 
 Columns (medians over the scans, cm): canonical v2v raw and centred (the paper's v2v), the centred error along the
-true normals and across them (tangential: sliding, invisible to distance-to-surface terms), posed v2v in the
-pipeline frame (the truth's posed vertices brought in with the scan's `to_pipeline`), the share of scans where
-the stage's posed v2v is worse than posed X0's, and the worst posed v2v. Then per body region the centred
+true normals and across them (tangential: sliding, invisible to distance-to-surface terms), the centred error
+left after the best rotation of the whole canonical body onto the truth and that rotation's angle in degrees
+(a lean the scan cannot show: `metrics.rotation_to_truth`), posed v2v in the pipeline frame (the truth's posed
+vertices brought in with the scan's `to_pipeline`), the share of scans where the stage's posed v2v is worse
+than posed X0's, and the worst posed v2v. Then per body region the centred
 per-vertex error (median over scans of the region's mean), the Spearman rank correlation of each score (Chamfer,
 mm) with the true error (centred v2v of what was scored), and the stages' seconds per scan (medians).
 """
@@ -119,8 +121,10 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
 def measure(stage_rows: dict, name: str, canonical, posed, truth, scan, truth_posed, faces, regions):
     err = metrics.per_vertex_error_cm(canonical - canonical.mean(0), truth - truth.mean(0))
     normal, tangential = metrics.normal_tangential_cm(canonical, truth, faces)
+    rotated, lean = metrics.rotation_to_truth(canonical, truth)
     stage_rows[name] = dict(
         raw=metrics.v2v_cm(canonical, truth), centred=float(err.mean()), normal=normal, tangential=tangential,
+        rotated=rotated, lean=lean,
         posed=metrics.posed_v2v_cm(posed, scan, truth_posed) if posed is not None else np.nan,
         regions=[float(err[regions == r].mean()) for r in range(len(metrics.REGIONS))])
 
@@ -264,14 +268,17 @@ def main() -> None:
     stages = [s for s in STAGES if s in rows[0]["stages"]]
     med = lambda stage, key: float(np.median([r["stages"][stage][key] for r in rows]))  # noqa: E731
     print(f"\n# {len(rows)} {args.split} scans; medians, cm")
-    print(f"{'stage':20s} {'raw':>6s} {'centred':>8s} {'normal':>7s} {'tangent':>8s} {'posed':>6s} "
-          f"{'>posed g':>9s} {'worst posed':>11s}")
+    print(f"{'stage':20s} {'raw':>6s} {'centred':>8s} {'normal':>7s} {'tangent':>8s} {'rotated':>8s} {'lean':>5s} "
+          f"{'posed':>6s} {'>posed g':>9s} {'worst posed':>11s}")
     for s in stages:
         posed = np.array([r["stages"][s]["posed"] for r in rows])
         g_posed = np.array([r["stages"]["g"]["posed"] for r in rows])
         worse = f"{100 * np.mean(posed > g_posed):8.0f}%" if np.isfinite(posed).all() and s != "g" else f"{'':9s}"
         print(f"{s:20s} {med(s, 'raw'):6.2f} {med(s, 'centred'):8.2f} {med(s, 'normal'):7.2f} "
-              f"{med(s, 'tangential'):8.2f} {med(s, 'posed'):6.2f} {worse} {np.nanmax(posed):11.2f}")
+              f"{med(s, 'tangential'):8.2f} {med(s, 'rotated'):8.2f} {med(s, 'lean'):5.2f} {med(s, 'posed'):6.2f} "
+              f"{worse} {np.nanmax(posed):11.2f}")
+    print("# rotated: centred v2v after the one rotation of the whole canonical body that best aligns it with the "
+          "truth (unobservable from a scan); lean: that rotation's angle, degrees")
     print("\n# centred per-vertex error by body region (median over scans of the region's mean), cm")
     print(f"{'stage':20s} " + " ".join(f"{r:>6s}" for r in metrics.REGIONS))
     for s in stages:

@@ -37,6 +37,7 @@ __all__ = [
     "normal_tangential_cm",
     "per_vertex_error_cm",
     "posed_v2v_cm",
+    "rotation_to_truth",
     "per_vertex_surface_error_cm",
     "per_vertex_surface_error_cm_naive",
     "v2p_cm",
@@ -92,6 +93,20 @@ def v2v_centred_cm(pred, truth) -> float:
     (metres, same vertex order) on their own vertex centroids, so a shift of the whole body does not count."""
     p, t = _check_pair(pred, truth)
     return v2v_cm(p - p.mean(axis=0), t - t.mean(axis=0))
+
+
+def rotation_to_truth(pred, truth) -> tuple[float, float]:
+    """(the paper's v2v in cm after the rotation about the centroid that best aligns `pred` with `truth`, that
+    rotation's angle in degrees); pred, truth (V, 3) metres, same vertex order. What one rotation of the whole
+    canonical body explains of its centred error: a rotation the scan cannot show, since rotating a canonical
+    body and conjugating every joint rotation by it poses to the same body (least squares, Kabsch)."""
+    p, t = _check_pair(pred, truth)
+    p, t = p - p.mean(axis=0), t - t.mean(axis=0)
+    u, _, vt = np.linalg.svd(p.T @ t)
+    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])  # a rotation, never a reflection
+    rotation = u @ flip @ vt  # p @ rotation is closest to t
+    angle = np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)))
+    return v2v_cm(p @ rotation, t), float(angle)
 
 
 def posed_v2v_cm(posed, scan, truth_posed) -> float:

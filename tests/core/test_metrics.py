@@ -180,6 +180,25 @@ def test_centred_v2v_ignores_a_shift_of_the_whole_body_and_nothing_else():
     assert v2v_cm(pred + [0.3, -0.2, 0.05], v) > 35  # the raw v2v counts the shift (36.4 cm long)
 
 
+def test_rotation_to_truth_finds_a_lean_of_the_whole_body_and_only_that():
+    from scipy.spatial.transform import Rotation
+
+    from bliss_core.metrics import rotation_to_truth, v2v_centred_cm
+
+    v, _ = body_mesh(2)
+    lean = Rotation.from_rotvec(np.radians([2.0, -1.0, 0.0])).as_matrix()
+    leaning = (v - v.mean(0)) @ lean.T + [0.1, 0.0, 0.2]
+    assert v2v_centred_cm(leaning, v) > 0.5  # a lean counts in the paper's v2v
+    rotated, angle = rotation_to_truth(leaning, v)
+    assert rotated == pytest.approx(0.0, abs=1e-6)
+    assert angle == pytest.approx(np.sqrt(5.0), abs=1e-6)
+    noisy = perturbed(v, 0.01)  # no rotation: little to explain (noise fits a fraction of a degree)
+    rotated, angle = rotation_to_truth(noisy, v)
+    assert angle < 1.0 and rotated == pytest.approx(v2v_centred_cm(noisy, v), rel=0.03)
+    mirrored = v * [-1.0, 1.0, 1.0]  # a reflection is not a rotation
+    assert rotation_to_truth(mirrored, v)[0] > 1.0
+
+
 def test_error_along_the_normals_and_across_them():
     from bliss_core.metrics import normal_tangential_cm
 

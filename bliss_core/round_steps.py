@@ -27,9 +27,8 @@ from bliss_core.selection import usable_pairs
 from bliss_core.workspace import check_workspace_template, workspace_template
 from bliss_core.workspace_repair import snapshot_round
 
-__all__ = ["check_plan", "check_registrations", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca", "retrain_deformer",
-           "widen_final_space",
-           "start_round"]
+__all__ = ["check_plan", "check_registrations", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca",
+           "retrain_deformer", "start_round", "widen_final_space"]
 
 _LOG = logging.getLogger("bliss")
 

@@ -226,6 +226,7 @@ def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_fi
     assert again["reused"] and again["model_version"] == model["model_version"]
     # the final fit's space: the round's 8 components and one direction per pair of what they miss of its target
     from bliss_core.models import ModelCache
+    from bliss_core.shape_space import load_shape_space
     from bliss_core.workspace import Workspace
 
     paths = RoundPaths.of(Workspace.open(ws), 1)
@@ -234,6 +235,9 @@ def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_fi
     stamp = paths.final_space.stat().st_mtime_ns
     assert retrain_deformer.fn(str(ws), 1, pairs)["model_version"] == model["model_version"]
     assert paths.final_space.stat().st_mtime_ns == stamp  # reused, not rebuilt
+    paths.final_space.write_bytes(b"not a shape space")  # damaged: rebuilt from the same inputs
+    assert retrain_deformer.fn(str(ws), 1, pairs)["model_version"] == model["model_version"]
+    assert load_shape_space(paths.final_space).version == info["version"]
     round_model = ModelCache().round_model(Workspace.open(ws), 1)
     assert round_model.final_fit_model.space.n_components == 10 and round_model.fit_model.space.n_components == 8
     reg = register_scan.fn(str(ws), 1, plan["pending"][0])

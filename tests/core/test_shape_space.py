@@ -318,7 +318,9 @@ def test_widening_adds_what_the_space_misses_of_other_registrations():
     np.testing.assert_array_equal(wide.components[:5], space.components)  # the space's own come first
     np.testing.assert_allclose(wide.components @ wide.components.T, np.eye(13), atol=1e-10)
     # the new directions hold the others' residuals: none of them is farther from the wider space
-    residual = lambda sp, x: np.linalg.norm(x - reconstruct(sp, project(sp, x)), axis=(1, 2))  # noqa: E731
+    def residual(sp, x):
+        return np.linalg.norm(x - reconstruct(sp, project(sp, x)), axis=(1, 2))
+
     assert (residual(wide, others) < residual(space, others) - 1e-6).all()
     # and carry their spread: the others' whitened coefficients along them have RMS 1 (not centred)
     betas = project(wide, others)[:, 5:]

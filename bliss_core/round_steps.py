@@ -122,7 +122,7 @@ def pca_training_set(ws, number: int, r_pca: Sequence[str]) -> tuple[np.ndarray,
 def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
     """B_PCA = PCA(R_PCA): mean + k components of `pca_training_set`, saved as rounds/<n>/pca.npz with its
     version (content hash)."""
-    from bliss_core.shape_space import fit_shape_space, load_shape_space, save_shape_space
+    from bliss_core.shape_space import fit_shape_space, save_shape_space
 
     t0 = time.perf_counter()
     cfg = round_config(ws, number)
@@ -131,14 +131,9 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
     inputs = dict(ids=sha256_arrays(np.array(list(r_pca))), verts=sha256_arrays(verts), k=k)
     if weights is not None:
         inputs["bliss_weight"] = cfg.bliss_weight
-    old = read_json(paths.pca_info)
-    if old and old.get("inputs") == inputs and paths.pca.is_file():
-        try:
-            space = load_shape_space(paths.pca)
-            if space.version == old["version"]:
-                return dict(old, reused=True, seconds=time.perf_counter() - t0)
-        except (OSError, ValueError):
-            pass  # unreadable: rebuild below
+    old = _saved_space(paths.pca, paths.pca_info, inputs)
+    if old:
+        return dict(old, reused=True, seconds=time.perf_counter() - t0)
     space = fit_shape_space(verts.astype(np.float64), k=k, weights=weights)
     save_shape_space(space, paths.pca)
     info = dict(version=space.version, n_train=space.n_train, k=space.n_components, path=str(paths.pca),
@@ -190,6 +185,12 @@ def widen_final_space(ws, number: int, pairs: Sequence[dict], *, log=None) -> st
 
     cfg = round_config(ws, number)
     paths = RoundPaths.of(ws, number)
+    # each pair's key hashes its target: decided without reading the pairs' files
+    inputs = dict(pca=read_json(paths.pca_info)["version"], pairs=sorted([p["scan_id"], p["key"]] for p in pairs),
+                  components=cfg.residual_components)
+    old = _saved_space(paths.final_space, paths.final_space_info, inputs)
+    if old:
+        return old["version"]
     space = load_shape_space(paths.pca)
     targets = {}
     for p in pairs:
@@ -197,15 +198,6 @@ def widen_final_space(ws, number: int, pairs: Sequence[dict], *, log=None) -> st
         if not meta.get("leave_one_out"):
             targets[p["scan_id"]] = arrays["target"]
     ids = sorted(targets)
-    inputs = dict(pca=space.version, ids=sha256_arrays(np.array(ids)),
-                  targets=sha256_arrays(*[targets[i] for i in ids]), components=cfg.residual_components)
-    old = read_json(paths.final_space_info)
-    if old and old.get("inputs") == inputs and paths.final_space.is_file():
-        try:
-            if load_shape_space(paths.final_space).version == old["version"]:
-                return old["version"]
-        except (OSError, ValueError):
-            pass  # unreadable: rebuilt below
     widened = widen_shape_space(space, np.array([targets[i] for i in ids]).reshape(-1, space.n_verts, 3),
                                 cfg.residual_components)
     save_shape_space(widened, paths.final_space)
@@ -215,6 +207,21 @@ def widen_final_space(ws, number: int, pairs: Sequence[dict], *, log=None) -> st
                        f"and {widened.n_components - space.n_components} directions of what they miss of "
                        f"{len(ids)} R_DEFORM registrations (version {widened.version})")
     return widened.version
+
+
+def _saved_space(path: Path, info_path: Path, inputs: dict) -> dict | None:
+    """The info (rounds/<n>/*.json) of the shape space saved at `path` when it was built from `inputs` and still
+    reads back as that version; None: build it (again)."""
+    from bliss_core.shape_space import load_shape_space
+
+    old = read_json(info_path)
+    if old and old.get("inputs") == inputs and path.is_file():
+        try:
+            if load_shape_space(path).version == old["version"]:
+                return old
+        except (OSError, ValueError):
+            pass  # unreadable: built again
+    return None
 
 
 def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version: str, used: list, log):

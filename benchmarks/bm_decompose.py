@@ -18,7 +18,9 @@ fit's, which runs even where the template turns it off. Per stage:
 
 - floor: the true canonical body projected orthogonally onto the space (what no fit in the space can beat);
 - g: X0, posed with g's pose; f: X', posed with the registration's pose (what the round wrote before the final
-  fit existed); final(g) / final(f): the final fit (`final_fit`) after g alone / after f;
+  fit existed); final(g) / final(f): the final fit (`final_fit`) after g alone / after f; calibrated: final(f)
+  calibrated and its pose fitted anew (`register.calibrate`), the registration a round writes, the calibration
+  learned as a round's `calibrate_registrations` learns it, from cross-fitted registrations of f's pairs;
 - oracles: a pose-only fit given the true canonical shape, and given the floor shape (same optimizer).
 
 Columns (medians over the scans, cm): canonical v2v raw and centred (the paper's v2v), the centred error along the
@@ -58,7 +60,7 @@ from bliss_core.template import load_template  # noqa: E402
 from bliss_core.template_build import template_path  # noqa: E402
 from bliss_core.workspace import Workspace, load_scan, workspace_template  # noqa: E402
 
-STAGES = ("floor", "g", "f", "final(g)", "final(f)", "pose | true shape", "pose | floor shape")
+STAGES = ("floor", "g", "f", "final(g)", "final(f)", "calibrated", "pose | true shape", "pose | floor shape")
 
 
 def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids=()):
@@ -66,7 +68,8 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
     loo_pca (ids, shapes): also a pair from each of these manual registrations, X0 fitted with the space of
     the others (leave-one-out); truth_ids: also a pair from each of these scans with its synthetic truth as the
     target (what more manual registrations would give f). Returns (f, how, the targets of those pairs (N, V, 3)
-    whose fit is usable: what the final fit's space is widened by, as a round's R_DEFORM pairs)."""
+    whose fit is usable: what the final fit's space is widened by, as a round's R_DEFORM pairs; every usable pair's
+    X0, g's pose and fit Chamfer, target, scan id and whether it is an R_DEFORM pair: the calibration's inputs)."""
     import pandas as pd
     import torch
 
@@ -88,16 +91,26 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
                                     + ([list(loo_pca[0])] if loo_pca else [])).encode()).hexdigest()[:16]
     path = cache_dir / f"njf-{key}.safetensors"
     usable_path = path.with_suffix(".json")  # the registered_deform pairs whose fit g(S) is usable
-    if path.is_file() and usable_path.is_file():
+    pairs_path = cache_dir / f"pairs-{key}.npz"  # every usable pair's X0, pose, target and g's fit Chamfer
+    if path.is_file() and usable_path.is_file() and pairs_path.is_file():
         usable = json.loads(usable_path.read_text())
+        with np.load(pairs_path) as z:
+            pairs = {k: z[k] for k in z.files}
         return (njf_checkpoint.load_checkpoint(path, system), f"cached {path.name}",
-                np.array([targets[i] for i in usable]).reshape(-1, *fit_model.mean.shape))
-    samples, usable = [], []
+                np.array([targets[i] for i in usable]).reshape(-1, *fit_model.mean.shape), pairs)
+    samples, usable, pairs = [], [], dict(ids=[], x0=[], pose=[], target=[], chamfer=[], deform=[])
+
+    def add(scan_id, x0, canonical, fit, target, deform):
+        samples.append(prepare_sample(system, x0, canonical, target, pose=fit.pose, space=fit_model.space,
+                                      config=cfg.njf))
+        for name, value in (("ids", scan_id), ("x0", x0), ("pose", fit.pose), ("target", target),
+                            ("chamfer", fit.fit_chamfer_mm), ("deform", deform)):
+            pairs[name].append(value)
+
     for scan_id in ids:
         x0, canonical, fit = deform_pair(fit_model, load_scan(ws, scan_id).points)
         if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
-            samples.append(prepare_sample(system, x0, canonical, targets[scan_id], pose=fit.pose,
-                                          space=fit_model.space, config=cfg.njf))
+            add(scan_id, x0, canonical, fit, targets[scan_id], True)
             usable.append(scan_id)
     if loo_pca:
         from bliss_core.fit import FitModel
@@ -108,14 +121,15 @@ def train_f(ws, system, fit_model, cfg, cache_dir: Path, loo_pca=None, truth_ids
             loo_model = FitModel(fit_model.template, loo_space, cfg.fit)
             x0, canonical, fit = deform_pair(loo_model, load_scan(ws, scan_id).points)
             if pair_usable(fit.fit_chamfer_mm, cfg.fit.max_fit_chamfer_mm):
-                samples.append(prepare_sample(system, x0, canonical, shapes[i], pose=fit.pose,
-                                              space=fit_model.space, config=cfg.njf))
+                add(scan_id, x0, canonical, fit, shapes[i], False)
     torch.set_num_threads(1)
     model, _ = njf.train_njf(system, samples, cfg.njf, progress=False)
     njf_checkpoint.save_checkpoint(model, model.config, path)
     usable_path.write_text(json.dumps(usable))
+    pairs = {k: np.array(v) for k, v in pairs.items()}
+    np.savez(pairs_path, **pairs)
     return (njf_checkpoint.load_checkpoint(path, system), f"trained on {len(samples)} pairs, saved {path.name}",
-            np.array([targets[i] for i in usable]).reshape(-1, *fit_model.mean.shape))
+            np.array([targets[i] for i in usable]).reshape(-1, *fit_model.mean.shape), pairs)
 
 
 def measure(stage_rows: dict, name: str, canonical, posed, truth, scan, truth_posed, faces, regions):
@@ -163,7 +177,7 @@ def main() -> None:
     from bliss_core.deformers import NJFDeformer, NoDeformer
     from bliss_core.fit import FitModel
     from bliss_core.models import RoundModel
-    from bliss_core.register import pose_registration, refine, register_points
+    from bliss_core.register import calibrate, pose_registration, refine, register_points
     from scipy.stats import spearmanr
 
     torch.set_num_threads(1)
@@ -195,9 +209,9 @@ def main() -> None:
     cache.mkdir(parents=True, exist_ok=True)
     if args.no_f:
         cfg = dataclasses.replace(cfg, deformer="none")
-        njf_model, how, deform_targets = None, "skipped (--no-f)", np.zeros((0, *space.mean.shape))
+        njf_model, how, deform_targets, f_pairs = None, "skipped (--no-f)", np.zeros((0, *space.mean.shape)), None
     else:
-        njf_model, how, deform_targets = train_f(
+        njf_model, how, deform_targets, f_pairs = train_f(
             ws, system, fit_model, cfg, cache, (pca_ids, shapes) if cfg.pca_pairs and not args.no_pca_pairs
             else None, f_ids)
     # g and f as a round runs them; the final fit is run here, from either, with the round's final space
@@ -207,6 +221,29 @@ def main() -> None:
     final_model = FitModel(template, widen_shape_space(space, deform_targets, n_residual), cfg.fit)
     regions = metrics.body_regions(template.bone_names, template.weights)
     solver = OffsetSolver(template.faces, template.n_verts, final_cfg)
+    calibration = None
+    n_calibration = cfg.replace(final_fit=final_cfg).calibration_components
+    if f_pairs is not None and n_calibration:  # as a round's calibrate_registrations, from f's pairs
+        from bliss_core.calibration import CalibrationPair, cross_fitted_registrations, fit_calibration
+        from bliss_core.shape_space import fit_shape_space_without
+        from bliss_core.subsample import subsample_points
+
+        p, index = f_pairs, {s: i for i, s in enumerate(pca_ids)}
+        cal_pairs = [CalibrationPair(p["ids"][i], p["x0"][i], p["pose"][i], p["target"][i], float(p["chamfer"][i]),
+                                     np.asarray(subsample_points(load_scan(ws, p["ids"][i]).points), np.float64),
+                                     None if p["deform"][i] else fit_shape_space_without(shapes, index[p["ids"][i]],
+                                                                                         k=cfg.k))
+                     for i in range(len(p["ids"]))]
+        t = time.perf_counter()
+        cal_model = RoundModel(template, fit_model, deformer, solver, cfg.replace(final_fit=final_cfg), "cal")
+        crossed = cross_fitted_registrations(cal_model, cal_pairs)
+        calibration = fit_calibration(crossed, p["target"], p["target"], n_calibration)
+        c = calibration.correction
+        print(f"# calibration: {len(cal_pairs)} cross-fitted registrations (centred "
+              f"{np.mean([metrics.v2v_centred_cm(x, t) for x, t in zip(crossed, p['target'])]):.3f} cm mean) "
+              f"in {calibration.space.n_components} directions of their manual ones: ridge {c.ridge_weight}, "
+              f"RMS {100 * c.zero_rmse_m:.3f} -> {100 * c.loo_rmse_m:.3f} cm (leave-one-out); "
+              f"{'kept' if calibration.active else 'none kept'}; {time.perf_counter() - t:.0f} s")
     print("# machine:", machine(), "; threads: 1")
     print(f"# {args.workspace}: PCA k = {cfg.k} of {len(pca_ids)} shapes; f {how}; "
           f"final fit {final_cfg}, its space {final_model.space.n_components} components "
@@ -250,6 +287,12 @@ def main() -> None:
             scores[f"{name} offsets"] = 1000 * float(np.sqrt((out.offsets ** 2).sum(axis=1).mean()))
             scores[f"{name} from X0"] = metrics.v2v_centred_cm(out.verts, reg.x0)  # how far the path moved X0
             finals[name] = out.verts
+            if name == "final(f)" and calibration is not None:  # the registration as a round writes it
+                cal = calibrate(calibration, final_model, out, scan.points, final_cfg, solver, index)
+                seconds["calibrated"] = cal.seconds
+                cal_posed = pose_registration(template, cal.verts, cal.pose)
+                measure(st, "calibrated", cal.verts, cal_posed, truth, scan, truth_posed, template.faces, regions)
+                scores["calibrated"] = chamfer(cal_posed, index).chamfer_mm
         if len(finals) == 2:  # two fits of one scan that disagree: the scan leaves the shape open
             scores["final(f) from final(g)"] = metrics.v2v_centred_cm(finals["final(f)"], finals["final(g)"])
         if not args.no_oracles:
@@ -262,7 +305,8 @@ def main() -> None:
         rows.append(dict(scan_id=scan_id, stages=st, seconds=seconds, scores=scores))
         print(f"  {scan_id}: posed g {st['g']['posed']:.2f} f {st['f']['posed']:.2f} final "
               f"{st.get('final(f)', st.get('final(g)'))['posed']:.2f}; centred g {st['g']['centred']:.2f} "
-              f"f {st['f']['centred']:.2f} final {st.get('final(f)', st.get('final(g)'))['centred']:.2f} cm",
+              f"f {st['f']['centred']:.2f} final {st.get('final(f)', st.get('final(g)'))['centred']:.2f}"
+              + (f" calibrated {st['calibrated']['centred']:.2f}" if "calibrated" in st else "") + " cm",
               flush=True)
 
     stages = [s for s in STAGES if s in rows[0]["stages"]]
@@ -285,7 +329,7 @@ def main() -> None:
         per = np.median([r["stages"][s]["regions"] for r in rows], axis=0)
         print(f"{s:20s} " + " ".join(f"{v:6.2f}" for v in per))
     print("\n# Spearman of the score (Chamfer of the posed result to the scan) with the true error (centred v2v)")
-    for s in ("g", "f", "final(g)", "final(f)"):
+    for s in ("g", "f", "final(g)", "final(f)", "calibrated"):
         if s not in rows[0]["scores"]:
             continue
         rho = spearmanr([r["scores"][s] for r in rows], [r["stages"][s]["centred"] for r in rows]).statistic

@@ -139,6 +139,13 @@ class BlissConfig:
         return ff.residual_components if ff.enabled and ff.fit_betas and self.trains else 0
 
     @property
+    def calibration_components(self) -> int:
+        """Components the round's calibration reads (`FinalFitConfig.calibration_components`): only where the
+        final fit runs and the round trains a deformer (its training pairs are the calibration's)."""
+        ff = self.final_fit
+        return ff.calibration_components if ff.enabled and self.trains else 0
+
+    @property
     def workers(self) -> int:
         """Resolved number of parallel workers (max_workers, or the CPU cores)."""
         return self.max_workers or max(1, os.cpu_count() or 1)
@@ -181,6 +188,7 @@ class BlissConfig:
         """The config a round recorded (round.json), read as the version that wrote it ran: without a `final_fit` entry,
         no final fit; without `final_fit.passes`, one pass; without `final_fit.first_pose_iterations`, a first pose
         step like the others; without `final_fit.residual_components`, the space alone in its pose steps; without
+        `final_fit.calibration_components`, no calibration of the registrations; without
         `fit.max_shape_step`, no cap on g's shape steps; without `fit.coarse_vertices`, g's coarse stage at every
         vertex; without `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the
         space alone; without `fit.fine_shape_prior_scale`, the betas let go in the fine stage like the pose;
@@ -194,6 +202,7 @@ class BlissConfig:
             data["final_fit"].setdefault("passes", 1)  # the final fit ran one pass before it had more
             data["final_fit"].setdefault("first_pose_iterations", None)  # and a first pose step like the others
             data["final_fit"].setdefault("residual_components", 0)  # and the space alone in its pose steps
+            data["final_fit"].setdefault("calibration_components", 0)  # and no calibration after it
         if isinstance(data.get("fit"), Mapping):
             data["fit"] = dict(data["fit"])
             data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
@@ -255,6 +264,8 @@ class BlissConfig:
                 del data["final_fit"]["first_pose_iterations"]
             if not self.residual_components:  # none used: as versions before the setting hashed it
                 del data["final_fit"]["residual_components"]
+            if not self.calibration_components:  # likewise
+                del data["final_fit"]["calibration_components"]
         if data["k_max"] is None:
             del data["k_max"]  # k fixed: as versions before a growing space hashed it
         if data["bliss_weight"] == 1:

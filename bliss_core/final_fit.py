@@ -98,6 +98,12 @@ class FinalFitConfig:
     with `fit_betas`. 32: round-1 conditions, the registration's centred median 1.34 -> 1.26 cm on the small
     preset (20 directions, all there are), 1.17 -> 1.06 on the paper preset (docs/BENCHMARKS.md, "What the
     space misses of R_DEFORM"); 0: the space alone (rounds recorded before)."""
+    calibration_components: int = 200
+    """Where the round trains a deformer: the registration is calibrated after the final fit (`calibration`: a
+    ridge from its coordinates in the principal directions of the round's manual registrations, this many at most,
+    to its error, learned from cross-fitted registrations of f's training pairs). 200: all there are at paper
+    scale (199); 0: none (rounds recorded before). Measured in docs/BENCHMARKS.md, "The calibration of the
+    registrations"."""
     laplacian_weight: float = 300.0
     """w_lap: smoothness of the offsets (larger: offsets vary more slowly over the surface)."""
     offset_weight: float = 0.01
@@ -114,7 +120,7 @@ class FinalFitConfig:
         if not isinstance(self.passes, int) or self.passes < 1:
             raise ConfigError(f"final fit config: passes must be a positive integer, got {self.passes!r}")
         counts = ("alternations", "pose_iterations", "offset_iterations", "solves_per_match", "points",
-                  "residual_components")
+                  "residual_components", "calibration_components")
         for name in counts + (() if self.first_pose_iterations is None else ("first_pose_iterations",)):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ConfigError(f"final fit config: {name} must be a non-negative integer, got "

@@ -11,7 +11,7 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -22,6 +22,9 @@ from bliss_core.final_fit import OffsetSolver
 from bliss_core.fit import FitModel
 from bliss_core.round_store import RoundPaths, read_json, round_config, round_info, sha256_arrays, stored_model
 from bliss_core.template import Template
+
+if TYPE_CHECKING:
+    from bliss_core.calibration import Calibration
 
 __all__ = ["ModelCache", "RoundModel", "load_round_model", "make_deformer", "model_files_hint", "model_version",
            "njf_checkpoint_version", "template_content_digest"]
@@ -39,12 +42,14 @@ def njf_checkpoint_version(path: Path) -> str:
 
 
 def model_version(pca_version: str, deformer_version: str | None, config_digest: str,
-                  final_space_version: str | None = None) -> str:
+                  final_space_version: str | None = None, calibration_version: str | None = None) -> str:
     """The version of a round's registration model: its shape space, trained deformer weights and settings
-    (the "njf-" part names the trained weights, "none" when the deformer has none), and the final fit's
-    shape space where it has its own (a ".fin-" part; rounds without one keep their versions)."""
+    (the "njf-" part names the trained weights, "none" when the deformer has none), the final fit's shape space
+    where it has its own (a ".fin-" part) and the calibration where it has one (".cal-"); rounds without them
+    keep their versions."""
     version = f"pca-{pca_version[:12]}.njf-{(deformer_version or 'none')[:12]}.cfg-{config_digest[:12]}"
-    return version + (f".fin-{final_space_version[:12]}" if final_space_version else "")
+    version += f".fin-{final_space_version[:12]}" if final_space_version else ""
+    return version + (f".cal-{calibration_version[:12]}" if calibration_version else "")
 
 
 def template_content_digest(template: Template) -> str:
@@ -60,7 +65,8 @@ def template_content_digest(template: Template) -> str:
 class RoundModel:
     """What registering a scan needs: the template, the fit model of g, the deformer f, the final fit's
     factorized offset solve (None when the config turns the final fit off), the config, the model version,
-    and the fit model of the final fit where its shape space is not g's (`round_steps.widen_final_space`)."""
+    the fit model of the final fit where its shape space is not g's (`round_steps.widen_final_space`), and the
+    calibration of the registrations where the round has one (`calibration`)."""
 
     template: Template
     fit_model: FitModel
@@ -69,6 +75,7 @@ class RoundModel:
     config: BlissConfig
     version: str
     final_model: FitModel | None = None
+    calibration: "Calibration | None" = None
 
     @property
     def final_fit_model(self) -> FitModel:
@@ -93,19 +100,22 @@ def make_deformer(config: BlissConfig, template: Template, njf_path: Path | None
 
 
 def load_round_model(template: Template, pca_path: Path, njf_path: Path | None, config: BlissConfig,
-                     final_space_path: Path | None = None) -> RoundModel:
-    """Load a round's shape space (and NJF weights, for the "njf" deformer; and the final fit's shape space,
-    where the round has one) for `template`."""
+                     final_space_path: Path | None = None, calibration_path: Path | None = None) -> RoundModel:
+    """Load a round's shape space (and NJF weights, for the "njf" deformer; the final fit's shape space and the
+    calibration, where the round has them) for `template`."""
+    from bliss_core.calibration import load_calibration
     from bliss_core.shape_space import load_shape_space
 
     space = load_shape_space(pca_path)
     deformer = make_deformer(config, template, njf_path, space)
     solver = OffsetSolver(template.faces, template.n_verts, config.final_fit) if config.final_fit.enabled else None
     final_space = load_shape_space(final_space_path) if final_space_path is not None else None
+    calibration = load_calibration(calibration_path) if calibration_path is not None else None
     return RoundModel(template, FitModel(template, space, config.fit), deformer, solver, config,
                       model_version(space.version, deformer.version, config.digest(),
-                                    final_space.version if final_space else None),
-                      FitModel(template, final_space, config.fit) if final_space else None)
+                                    final_space.version if final_space else None,
+                                    calibration.version if calibration else None),
+                      FitModel(template, final_space, config.fit) if final_space else None, calibration)
 
 
 class ModelCache:
@@ -185,7 +195,8 @@ class ModelCache:
         def load():
             try:
                 model = load_round_model(template, paths.pca, paths.njf if info["njf_version"] else None, config,
-                                         paths.final_space if info.get("final_space_version") else None)
+                                         paths.final_space if info.get("final_space_version") else None,
+                                         paths.calibration if info.get("calibration_version") else None)
             except (OSError, BlissError) as exc:  # a model file of the round missing or damaged
                 raise WorkspaceError(model_files_hint(ws, number, exc)) from None
             if model.version != info["model_version"]:

@@ -48,6 +48,12 @@ class PoseCorrection:
     zero_rmse_m: float = math.nan
     loo: np.ndarray | None = None
 
+    def evaluate(self, features) -> np.ndarray:
+        """C(f) (..., 3V) for features f (..., D), metres."""
+        finite = np.isfinite(self.scale)
+        z = np.where(finite, (np.asarray(features, np.float64) - self.mean) / np.where(finite, self.scale, 1.0), 0.0)
+        return (z @ self.basis.T) @ self.coefficients + self.bias
+
     @classmethod
     def empty(cls, n_features: int, rank: int = 0, n_verts: int = 0) -> "PoseCorrection":
         return cls(np.zeros(n_features), np.ones(n_features), np.zeros((rank, n_features)),

@@ -7,6 +7,7 @@
 3. the final fit of the registration to the scan (`final_fit`, `refine`): pose, shape coefficients and smooth
    canonical offsets, so that the posed registration X overlays the scan (X = X' when the config turns it off);
    from X0 as well when the fit from X' ends farther from the scan than g's fit, or X' starts far from it;
+   then, where the round has one, the calibration of the registration (`calibration`, `calibrate`);
 4. pose: X posed with its pose (LBS, joints regressed from X), in the scan's pipeline frame; the final fit
    returns X posed already, and a deformer that poses X' itself (the baselines) keeps its posing when there
    is no final fit;
@@ -19,6 +20,7 @@ Dimension letters: V vertices, P scan points, J joints, K components.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -34,7 +36,7 @@ from bliss_core.models import RoundModel
 from bliss_core.subsample import subsample_points
 from bliss_core.template import Template
 
-__all__ = ["ScanRegistration", "deform_pair", "evaluate_registration", "pose_registration", "refine",
+__all__ = ["ScanRegistration", "calibrate", "deform_pair", "evaluate_registration", "pose_registration", "refine",
            "register_points", "scan_index", "score_registration"]
 
 
@@ -78,6 +80,9 @@ def register_points(model: RoundModel, points, index: ScanIndex | None = None) -
     if model.offset_solver is not None:  # 3. the final fit
         refined = refine(model.final_fit_model, verts, pose, points, model.config.final_fit, model.offset_solver,
                          index, fallback=(fit.x0, fit_pose, fit.fit_chamfer_mm))
+        if model.calibration is not None:  # 3b. its calibration, the pose fitted to it
+            refined = calibrate(model.calibration, model.final_fit_model, refined, points, model.config.final_fit,
+                                model.offset_solver, index)
         verts, pose, posed = refined.verts, refined.pose, refined.posed
     if posed is None:  # 4. pose
         posed = pose_registration(model.template, verts, pose)
@@ -112,6 +117,17 @@ def refine(fit_model: FitModel, verts, pose, points, config, solver, index: Scan
             return refined
     from_x0 = final_fit(fit_model, x0, x0_pose, points, config, solver, index)
     return from_x0 if chamfer(from_x0.posed, index).chamfer_mm < refined_mm else refined
+
+
+def calibrate(calibration, fit_model: FitModel, refined, points, config, solver, index: ScanIndex):
+    """Stage 3b: the final fit's registration `refined` (a `final_fit.FinalFitResult`) calibrated
+    (`calibration.Calibration`), and its pose fitted anew to the scan with that shape held (a pose step of the
+    final fit, `config.first_pose_iterations` iterations): the calibrated shape sits off the scan with the final
+    fit's pose where the calibration moved it, and closer than before with its own (paper preset, 30 eval scans:
+    posed v2v 0.84 cm mean before, 1.05 with the old pose, 0.76 with its own; docs/BENCHMARKS.md, "The calibration
+    of the registrations"). Returns a `final_fit.FinalFitResult` whose `verts` are the calibrated shape."""
+    pose_only = dataclasses.replace(config, alternations=0, fit_betas=False)
+    return final_fit(fit_model, calibration.apply(refined.verts), refined.pose, points, pose_only, solver, index)
 
 
 def scan_index(points) -> ScanIndex:

@@ -27,8 +27,8 @@ from bliss_core.selection import usable_pairs
 from bliss_core.workspace import check_workspace_template, workspace_template
 from bliss_core.workspace_repair import snapshot_round
 
-__all__ = ["check_plan", "check_registrations", "commit_round", "merge_round_rows", "new_registrations", "rebuild_pca",
-           "retrain_deformer", "start_round", "widen_final_space"]
+__all__ = ["calibrate_registrations", "check_plan", "check_registrations", "commit_round", "merge_round_rows",
+           "new_registrations", "rebuild_pca", "retrain_deformer", "start_round", "widen_final_space"]
 
 _LOG = logging.getLogger("bliss")
 
@@ -147,9 +147,10 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
 
 def retrain_deformer(ws, number: int, pairs: Sequence[dict], *, log=None) -> dict:
     """Train the round's deformer where it trains (NJF: f on the usable pairs, X0 = g(S_X).x0 and the
-    un-posed scan -> X, the manual registration; saved as rounds/<n>/njf.safetensors, and the final fit's shape
-    space from the same pairs, `widen_final_space`), then record the round's model version in
-    rounds/<n>/model.json. A deformer that trains nothing records only the version."""
+    un-posed scan -> X, the manual registration; saved as rounds/<n>/njf.safetensors, the final fit's shape
+    space from the same pairs, `widen_final_space`, and the calibration of the registrations,
+    `calibrate_registrations`), then record the round's model version in rounds/<n>/model.json. A deformer
+    that trains nothing records only the version."""
     t0 = time.perf_counter()
     log = log or _LOG
     cfg = round_config(ws, number)
@@ -169,9 +170,12 @@ def retrain_deformer(ws, number: int, pairs: Sequence[dict], *, log=None) -> dic
         njf_version, history, reused = _train_njf(ws, number, cfg, paths, pca["version"], used, log)
     final_version = widen_final_space(ws, number, used, log=log) if cfg.residual_components else None
     version = model_version(pca["version"], njf_version, cfg.digest(), final_version)
+    calibration_version = calibrate_registrations(ws, number, used, version, log=log) \
+        if cfg.calibration_components else None
+    version = model_version(pca["version"], njf_version, cfg.digest(), final_version, calibration_version)
     write_json(paths.model, dict(round=number, pca_version=pca["version"], njf_version=njf_version,
-                                 final_space_version=final_version, config_digest=cfg.digest(),
-                                 model_version=version))
+                                 final_space_version=final_version, calibration_version=calibration_version,
+                                 config_digest=cfg.digest(), model_version=version))
     return dict(model_version=version, njf_version=njf_version, n_pairs=len(used), reused=reused,
                 history=history, seconds=time.perf_counter() - t0)
 
@@ -207,6 +211,72 @@ def widen_final_space(ws, number: int, pairs: Sequence[dict], *, log=None) -> st
                        f"and {widened.n_components - space.n_components} directions of what they miss of "
                        f"{len(ids)} R_DEFORM registrations (version {widened.version})")
     return widened.version
+
+
+MIN_CALIBRATION_PAIRS = 3
+"""Fewer training pairs than this and a round learns no calibration (the ridge's leave-one-out needs three)."""
+
+
+def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_version_: str, *, log=None) -> str | None:
+    """The calibration of round `number`'s registrations (`calibration` module doc), learned from cross-fitted
+    registrations of the usable `pairs` (f's training pairs; `model_version_`: the round's model without a
+    calibration) in the principal directions of their manual registrations; saved as rounds/<n>/calibration.npz
+    (reused when its inputs are unchanged). Returns its version, or None when the ridge kept nothing (too few
+    pairs to learn from: the round's registrations are not calibrated)."""
+    from bliss_core.calibration import (CalibrationError, CalibrationPair, cross_fitted_registrations,
+                                        fit_calibration, load_calibration, save_calibration)
+    from bliss_core.models import ModelCache, load_round_model
+    from bliss_core.scan_steps import fit_model_without
+    from bliss_core.subsample import subsample_points
+    from bliss_core.template import load_template
+    from bliss_core.workspace import load_scan
+
+    t0 = time.perf_counter()
+    cfg = round_config(ws, number)
+    paths = RoundPaths.of(ws, number)
+    inputs = dict(model=model_version_, pairs=sorted([p["scan_id"], p["key"]] for p in pairs),
+                  components=cfg.calibration_components)
+    old = read_json(paths.calibration_info)
+    if old and old.get("inputs") == inputs:
+        if old["version"] is None:
+            return None
+        try:
+            if load_calibration(paths.calibration).version == old["version"]:
+                return old["version"]
+        except (OSError, CalibrationError):
+            pass  # unreadable: learned again
+    if len(pairs) < MIN_CALIBRATION_PAIRS:  # nothing to learn from
+        write_json(paths.calibration_info, dict(version=None, inputs=inputs, n_registrations=len(pairs)))
+        return None
+    template = load_template(Path(round_info(ws, number)["template"]["path"]))
+    model = load_round_model(template, paths.pca, paths.njf, cfg)
+    pca_version, models = read_json(paths.pca_info)["version"], ModelCache()
+    calibration_pairs = []
+    for p in pairs:  # f's pairs, in its order
+        meta, a = load_npz(Path(p["path"]))
+        space = fit_model_without(ws, number, p["scan_id"], model.fit_model, pca_version, models).space \
+            if meta.get("leave_one_out") else None
+        points = np.asarray(subsample_points(load_scan(ws, p["scan_id"]).points), np.float64)
+        calibration_pairs.append(CalibrationPair(p["scan_id"], a["x0"], a["pose"], a["target"],
+                                                 float(p["fit_chamfer_mm"]), points, space))
+    registrations = cross_fitted_registrations(model, calibration_pairs)
+    targets = np.array([p.target for p in calibration_pairs], np.float64)
+    calibration = fit_calibration(registrations, targets, targets, cfg.calibration_components)
+    version = calibration.version if calibration.active else None
+    if version:
+        save_calibration(calibration, paths.calibration)
+    c = calibration.correction
+    write_json(paths.calibration_info, dict(version=version, inputs=inputs, path=str(paths.calibration),
+                                            n_registrations=len(calibration_pairs), k=calibration.space.n_components,
+                                            ridge_weight=c.ridge_weight, loo_rmse_cm=100 * c.loo_rmse_m,
+                                            zero_rmse_cm=100 * c.zero_rmse_m))
+    (log or _LOG).info(
+        f"round {number}: calibration of the registrations from {len(calibration_pairs)} cross-fitted "
+        f"registrations, in {calibration.space.n_components} directions of their manual ones: "
+        + (f"RMS error {100 * c.zero_rmse_m:.2f} -> {100 * c.loo_rmse_m:.2f} cm (leave-one-out), version {version}"
+           if version else "none kept (it did not beat no calibration under leave-one-out)")
+        + f" ({time.perf_counter() - t0:.0f} s)")
+    return version
 
 
 def _saved_space(path: Path, info_path: Path, inputs: dict) -> dict | None:

@@ -71,6 +71,15 @@ class RoundPaths:
         return self.dir / "final_space.json"
 
     @property
+    def calibration(self) -> Path:
+        """The calibration of the round's registrations (`calibration`; rounds that train f)."""
+        return self.dir / "calibration.npz"
+
+    @property
+    def calibration_info(self) -> Path:
+        return self.dir / "calibration.json"
+
+    @property
     def model(self) -> Path:
         return self.dir / "model.json"
 

@@ -30,7 +30,7 @@ from bliss_core.round_store import (RoundPaths, load_candidate, round_config, sa
 from bliss_core.selection import fit_status
 from bliss_core.workspace import load_scan
 
-__all__ = ["evaluate_scan", "prepare_pair", "register_file", "register_scan", "score_scan"]
+__all__ = ["evaluate_scan", "fit_model_without", "prepare_pair", "register_file", "register_scan", "score_scan"]
 
 _LOG = logging.getLogger("bliss")
 
@@ -75,7 +75,7 @@ def prepare_pair(ws, number: int, scan_id: str, *, leave_one_out: bool = False, 
         return failed_record(scan_id, BlissError("no manual registration"), "prepare a training pair", log)
     target = tables.list_to_verts(manual["verts"].iloc[0])
     if leave_one_out:
-        fit_model = _fit_model_without(ws, number, scan_id, fit_model, pca_version, models)
+        fit_model = fit_model_without(ws, number, scan_id, fit_model, pca_version, models)
     try:
         scan = load_scan(ws, scan_id)
         with kdtree_threads(cfg.torch_threads):
@@ -90,7 +90,7 @@ def prepare_pair(ws, number: int, scan_id: str, *, leave_one_out: bool = False, 
                 reused=False, seconds=time.perf_counter() - t0)
 
 
-def _fit_model_without(ws, number: int, scan_id: str, fit_model, pca_version: str, models: ModelCache):
+def fit_model_without(ws, number: int, scan_id: str, fit_model, pca_version: str, models: ModelCache):
     """g with round `number`'s shape space rebuilt without `scan_id`'s registration (a member of R_PCA)."""
     from bliss_core.fit import FitModel
     from bliss_core.plan import plan_round

@@ -81,7 +81,7 @@ class TestBlissConfig:
         first["final_fit"] = {k: v for k, v in dict(first["final_fit"], alternations=3, offset_iterations=4,
                                                     solves_per_match=4).items()
                               if k not in ("passes", "restart_shape_prior", "first_pose_iterations",
-                                           "residual_components")}
+                                           "residual_components", "calibration_components")}
         first["fit"] = {k: v for k, v in first["fit"].items()
                         if k not in ("coarse_vertices", "retry_chamfer_mm", "bone_length_sd", "fine_shape_prior_scale")}
         assert BlissConfig.recorded(first).digest() == "ce9a0b1516733681"
@@ -93,6 +93,7 @@ class TestBlissConfig:
         two_passes = BlissConfig().replace(final_fit=FinalFitConfig(passes=2, first_pose_iterations=None)).to_dict()
         del two_passes["final_fit"]["first_pose_iterations"]  # rounds recorded before the setting
         del two_passes["final_fit"]["residual_components"]  # (and before the final fit's own space)
+        del two_passes["final_fit"]["calibration_components"]  # (and before the calibration)
         two_passes["njf"] = {k: v for k, v in two_passes["njf"].items() if k != "correction_shape"}
         before_retry = {k: v for k, v in two_passes.items() if k != "pca_pairs"}
         before_retry["fit"] = {k: v for k, v in before_retry["fit"].items()
@@ -135,11 +136,17 @@ class TestBlissConfig:
         assert BlissConfig().final_fit.first_pose_iterations == 4
         # and a round recorded before the final fit had a space of its own (session 15's defaults)
         own_first_step = BlissConfig().to_dict()
-        del own_first_step["final_fit"]["residual_components"]
+        del own_first_step["final_fit"]["residual_components"], own_first_step["final_fit"]["calibration_components"]
         assert BlissConfig.recorded(own_first_step).digest() == "d188fd6e4b3ae9f9"
         assert BlissConfig.recorded(own_first_step).residual_components == 0
-        assert BlissConfig().residual_components == 32
-        assert BlissConfig().digest() == "8becacac1d9a4daf"
+        # and a round recorded before the calibration of the registrations (sessions 16-17's defaults)
+        own_space = BlissConfig().to_dict()
+        del own_space["final_fit"]["calibration_components"]
+        assert BlissConfig.recorded(own_space).digest() == "8becacac1d9a4daf"
+        assert BlissConfig.recorded(own_space).calibration_components == 0
+        assert BlissConfig().residual_components == 32 and BlissConfig().calibration_components == 200
+        assert BlissConfig(deformer="none").calibration_components == 0  # no f: no pairs to learn it from
+        assert BlissConfig().digest() == "866c53a0cafa640d"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

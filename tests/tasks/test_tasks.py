@@ -240,6 +240,10 @@ def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_fi
     assert load_shape_space(paths.final_space).version == info["version"]
     round_model = ModelCache().round_model(Workspace.open(ws), 1)
     assert round_model.final_fit_model.space.n_components == 10 and round_model.fit_model.space.n_components == 8
+    # the calibration: two pairs are too few to learn one from, and the round records that it has none
+    calibration = read_json(paths.calibration_info)
+    assert calibration["version"] is None and calibration["n_registrations"] == 2
+    assert ".cal-" not in model["model_version"] and round_model.calibration is None
     reg = register_scan.fn(str(ws), 1, plan["pending"][0])
     _, arrays = load_candidate(reg["path"])
     assert not np.array_equal(arrays["verts"], arrays["x0"])  # X' = f(X0, S), not X0
@@ -247,7 +251,7 @@ def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_fi
 
 def test_a_pair_from_r_pca_is_fitted_with_a_space_that_has_not_seen_it(tiny_workspace, tmp_path, template_file):
     from bliss_core.models import ModelCache
-    from bliss_core.scan_steps import _fit_model_without
+    from bliss_core.scan_steps import fit_model_without
     from bliss_core.shape_space import project, reconstruct
     from bliss_core.workspace import Workspace
 
@@ -265,7 +269,7 @@ def test_a_pair_from_r_pca_is_fitted_with_a_space_that_has_not_seen_it(tiny_work
     # 7.4 mm a vertex against 3.9 mm for the round's space, which holds it in its 8 components)
     models = ModelCache()
     full, version = models.fit_model(Workspace.open(ws), 1)
-    without = _fit_model_without(Workspace.open(ws), 1, scan_id, full, version, models)
+    without = fit_model_without(Workspace.open(ws), 1, scan_id, full, version, models)
     assert without.space.n_train == full.space.n_train - 1
     target = arrays["target"].astype(np.float64)
     off = lambda space: np.abs(reconstruct(space, project(space, target)) - target).mean()  # noqa: E731

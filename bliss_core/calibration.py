@@ -34,7 +34,9 @@ import numpy as np
 from bliss_core.chamfer import ScanIndex
 from bliss_core.errors import BlissError, ConfigError
 from bliss_core.fit import FitModel
+from bliss_core.njf_inputs import correction_features
 from bliss_core.pose_correction import PoseCorrection, fit_pose_correction
+from bliss_core.register import refine
 from bliss_core.shape_space import ShapeSpace, fit_shape_space, project, widen_shape_space
 
 __all__ = ["Calibration", "CalibrationError", "CalibrationPair", "cross_fitted_registrations", "fit_calibration",
@@ -123,9 +125,6 @@ def cross_fitted_registrations(model, pairs: list[CalibrationPair]) -> np.ndarra
     its deformer the NJF trained on exactly these pairs): from its X0, by f with the pair's leave-one-out pose
     correction in place of f's own, and by the final fit in the space its X0 was fitted with, widened by the
     R_DEFORM registrations but its own (module doc)."""
-    from bliss_core.njf_inputs import correction_features
-    from bliss_core.register import refine  # (register imports the round model, which loads calibrations)
-
     fit_model, cfg = model.fit_model, model.config
     features = np.array([correction_features(p.pose, p.x0, fit_model.space, cfg.njf) for p in pairs])
     residuals = np.array([p.target - p.x0 for p in pairs], np.float64)

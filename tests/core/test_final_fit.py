@@ -2,6 +2,8 @@
 that already overlays the scan, leaves unseen regions where they were, and its offset solve matches a dense
 solve of the same equations."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -253,3 +255,33 @@ def test_a_space_widened_by_other_bodies_lets_the_fit_find_what_the_space_misses
           f"{errors[1]:.3f} cm; posed {v2v_cm(narrow_fit.posed, posed):.3f} / {v2v_cm(wide_fit.posed, posed):.3f}")
     assert errors[1] < 0.8 * errors[0] and errors[1] < 0.9 * v2v_centred_cm(start, truth)
     assert v2v_cm(wide_fit.posed, posed) < v2v_cm(narrow_fit.posed, posed)
+
+
+def test_a_calibrated_registration_keeps_its_shape_and_gets_its_own_pose(template, space, model):
+    """`register.calibrate`: the calibrated shape is the registration's shape moved by the calibration, exactly,
+    and its pose is fitted anew to the scan: with the final fit's pose it sits off the scan where the
+    calibration moved it, with its own it is back on it."""
+    from bliss_core.calibration import Calibration
+    from bliss_core.chamfer import ScanIndex, chamfer
+    from bliss_core.pose_correction import PoseCorrection
+    from bliss_core.register import calibrate, pose_registration
+
+    rng = np.random.default_rng(11)
+    truth = reconstruct(space, rng.normal(0, 0.7, space.n_components))
+    posed, pose = posed_body(template, truth, 11)
+    points = scan_of(template, posed, 11)
+    index = ScanIndex(points)
+    config, solver = FinalFitConfig(), OffsetSolver(template.faces, template.n_verts, FinalFitConfig())
+    wrong = truth + bulge(template, truth, "spine03", -0.02, 0.15)  # what a registration got wrong, alike
+    refined = final_fit(model, wrong, pose, points, FinalFitConfig(alternations=0, fit_betas=False), solver, index)
+    # a calibration that knows this error: it adds it back whatever the registration's coordinates
+    correction = dataclasses.replace(PoseCorrection.empty(space.n_components, 0, template.n_verts),
+                                     bias=(truth - wrong).ravel(), ridge_weight=1.0)
+    calibration = Calibration(space, correction)
+    out = calibrate(calibration, model, refined, points, config, solver, index)
+    np.testing.assert_allclose(out.verts, calibration.apply(refined.verts), atol=1e-12)
+    old_pose_mm = chamfer(pose_registration(template, out.verts, refined.pose), index).chamfer_mm
+    own_pose_mm = chamfer(out.posed, index).chamfer_mm
+    print(f"calibrated shape with the final fit's pose {old_pose_mm:.2f} mm from the scan, with its own "
+          f"{own_pose_mm:.2f} mm; {v2v_centred_cm(out.verts, truth):.3f} cm from the truth")
+    assert own_pose_mm < old_pose_mm and v2v_centred_cm(out.verts, truth) < 0.05

@@ -244,6 +244,7 @@ def main() -> None:
               f"in {calibration.space.n_components} directions of their manual ones: ridge {c.ridge_weight}, "
               f"RMS {100 * c.zero_rmse_m:.3f} -> {100 * c.loo_rmse_m:.3f} cm (leave-one-out); "
               f"{'kept' if calibration.active else 'none kept'}; {time.perf_counter() - t:.0f} s")
+        calibration = calibration if calibration.active else None  # none: a round writes the final fit's
     print("# machine:", machine(), "; threads: 1")
     print(f"# {args.workspace}: PCA k = {cfg.k} of {len(pca_ids)} shapes; f {how}; "
           f"final fit {final_cfg}, its space {final_model.space.n_components} components "

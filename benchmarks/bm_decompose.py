@@ -240,7 +240,7 @@ def main() -> None:
         calibration = fit_calibration(crossed, p["target"], p["target"], n_calibration)
         c = calibration.correction
         print(f"# calibration: {len(cal_pairs)} cross-fitted registrations (centred "
-              f"{np.mean([metrics.v2v_centred_cm(x, t) for x, t in zip(crossed, p['target'])]):.3f} cm mean) "
+              f"{np.mean([metrics.v2v_centred_cm(x, y) for x, y in zip(crossed, p['target'])]):.3f} cm mean) "
               f"in {calibration.space.n_components} directions of their manual ones: ridge {c.ridge_weight}, "
               f"RMS {100 * c.zero_rmse_m:.3f} -> {100 * c.loo_rmse_m:.3f} cm (leave-one-out); "
               f"{'kept' if calibration.active else 'none kept'}; {time.perf_counter() - t:.0f} s")

@@ -237,7 +237,7 @@ def main() -> None:
         t = time.perf_counter()
         cal_model = RoundModel(template, fit_model, deformer, solver, cfg.replace(final_fit=final_cfg), "cal")
         crossed = cross_fitted_registrations(cal_model, cal_pairs)
-        calibration = fit_calibration(crossed, p["target"], p["target"], n_calibration)
+        calibration = fit_calibration(crossed, p["target"], n_calibration)
         c = calibration.correction
         print(f"# calibration: {len(cal_pairs)} cross-fitted registrations (centred "
               f"{np.mean([metrics.v2v_centred_cm(x, y) for x, y in zip(crossed, p['target'])]):.3f} cm mean) "

@@ -88,19 +88,18 @@ def _content_version(space: ShapeSpace, correction: PoseCorrection) -> str:
     return h.hexdigest()[:16]
 
 
-def fit_calibration(registrations, truths, manual, components: int) -> Calibration:
+def fit_calibration(registrations, truths, components: int) -> Calibration:
     """The calibration learned from `registrations` (N, V, 3) of scans whose manual registrations are `truths`
-    (N, V, 3), in the principal directions of the manual registrations `manual` (M, V, 3; `components` of them
-    at most, and at most M - 1)."""
+    (N, V, 3), in the principal directions of those manual registrations (`components` of them at most, and at
+    most N - 1)."""
     x = np.asarray(registrations, np.float64)
     t = np.asarray(truths, np.float64)
     if x.shape != t.shape or x.ndim != 3:
         raise ConfigError(f"registrations and truths must both have shape (N, V, 3), got {x.shape} and {t.shape}")
-    manual = np.asarray(manual, np.float64)
-    if components < 1 or len(manual) < 2:
-        raise ConfigError(f"a calibration needs at least 2 manual registrations and 1 component, got "
-                          f"{len(manual)} and {components}")
-    space = fit_shape_space(manual, k=min(int(components), len(manual) - 1))
+    if components < 1 or len(t) < 2:
+        raise ConfigError(f"a calibration needs at least 2 registrations and 1 component, got {len(t)} and "
+                          f"{components}")
+    space = fit_shape_space(t, k=min(int(components), len(t) - 1))
     correction = fit_pose_correction(project(space, x).reshape(len(x), -1), t - x)
     return Calibration(space, dataclasses.replace(correction, loo=None))
 
@@ -153,7 +152,8 @@ def save_calibration(calibration: Calibration, path) -> Path:
     with atomic_open(Path(path)) as fh:
         np.savez(fh, format=np.array(FORMAT_NAME), version=np.array(calibration.version),
                  space_version=np.array(s.version), n_train=np.array(s.n_train), ridge_weights=weights,
-                 **{f"space_{n}": getattr(s, n) for n in _SPACE}, **{f"correction_{n}": getattr(c, n) for n in _CORRECTION})
+                 **{f"space_{n}": getattr(s, n) for n in _SPACE},
+                 **{f"correction_{n}": getattr(c, n) for n in _CORRECTION})
     return Path(path)
 
 

@@ -122,7 +122,7 @@ def pca_training_set(ws, number: int, r_pca: Sequence[str]) -> tuple[np.ndarray,
 def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
     """B_PCA = PCA(R_PCA): mean + k components of `pca_training_set`, saved as rounds/<n>/pca.npz with its
     version (content hash)."""
-    from bliss_core.shape_space import fit_shape_space, save_shape_space
+    from bliss_core.shape_space import fit_shape_space, load_shape_space, save_shape_space
 
     t0 = time.perf_counter()
     cfg = round_config(ws, number)
@@ -131,7 +131,7 @@ def rebuild_pca(ws, number: int, r_pca: Sequence[str], *, log=None) -> dict:
     inputs = dict(ids=sha256_arrays(np.array(list(r_pca))), verts=sha256_arrays(verts), k=k)
     if weights is not None:
         inputs["bliss_weight"] = cfg.bliss_weight
-    old = _saved_space(paths.pca, paths.pca_info, inputs)
+    old = _saved(paths.pca, paths.pca_info, inputs, load_shape_space)
     if old:
         return dict(old, reused=True, seconds=time.perf_counter() - t0)
     space = fit_shape_space(verts.astype(np.float64), k=k, weights=weights)
@@ -192,7 +192,7 @@ def widen_final_space(ws, number: int, pairs: Sequence[dict], *, log=None) -> st
     # each pair's key hashes its target: decided without reading the pairs' files
     inputs = dict(pca=read_json(paths.pca_info)["version"], pairs=sorted([p["scan_id"], p["key"]] for p in pairs),
                   components=cfg.residual_components)
-    old = _saved_space(paths.final_space, paths.final_space_info, inputs)
+    old = _saved(paths.final_space, paths.final_space_info, inputs, load_shape_space)
     if old:
         return old["version"]
     space = load_shape_space(paths.pca)
@@ -223,8 +223,8 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
     calibration) in the principal directions of their manual registrations; saved as rounds/<n>/calibration.npz
     (reused when its inputs are unchanged). Returns its version, or None when the ridge kept nothing (too few
     pairs to learn from: the round's registrations are not calibrated)."""
-    from bliss_core.calibration import (CalibrationError, CalibrationPair, cross_fitted_registrations,
-                                        fit_calibration, load_calibration, save_calibration)
+    from bliss_core.calibration import (CalibrationPair, cross_fitted_registrations, fit_calibration,
+                                        load_calibration, save_calibration)
     from bliss_core.models import ModelCache, load_round_model
     from bliss_core.scan_steps import fit_model_without
     from bliss_core.subsample import subsample_points
@@ -237,14 +237,11 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
     inputs = dict(model=model_version_, pairs=sorted([p["scan_id"], p["key"]] for p in pairs),
                   components=cfg.calibration_components)
     old = read_json(paths.calibration_info)
-    if old and old.get("inputs") == inputs:
-        if old["version"] is None:
-            return None
-        try:
-            if load_calibration(paths.calibration).version == old["version"]:
-                return old["version"]
-        except (OSError, CalibrationError):
-            pass  # unreadable: learned again
+    if old and old.get("inputs") == inputs and old["version"] is None:
+        return None  # learned from these pairs before, and none kept
+    old = _saved(paths.calibration, paths.calibration_info, inputs, load_calibration)
+    if old:
+        return old["version"]
     if len(pairs) < MIN_CALIBRATION_PAIRS:  # nothing to learn from
         write_json(paths.calibration_info, dict(version=None, inputs=inputs, n_registrations=len(pairs)))
         return None
@@ -260,8 +257,8 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
         calibration_pairs.append(CalibrationPair(p["scan_id"], a["x0"], a["pose"], a["target"],
                                                  float(p["fit_chamfer_mm"]), points, space))
     registrations = cross_fitted_registrations(model, calibration_pairs)
-    targets = np.array([p.target for p in calibration_pairs], np.float64)
-    calibration = fit_calibration(registrations, targets, targets, cfg.calibration_components)
+    calibration = fit_calibration(registrations, np.array([p.target for p in calibration_pairs], np.float64),
+                                  cfg.calibration_components)
     version = calibration.version if calibration.active else None
     if version:
         save_calibration(calibration, paths.calibration)
@@ -279,15 +276,14 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
     return version
 
 
-def _saved_space(path: Path, info_path: Path, inputs: dict) -> dict | None:
-    """The info (rounds/<n>/*.json) of the shape space saved at `path` when it was built from `inputs` and still
-    reads back as that version; None: build it (again)."""
-    from bliss_core.shape_space import load_shape_space
-
+def _saved(path: Path, info_path: Path, inputs: dict, load) -> dict | None:
+    """The info (rounds/<n>/*.json) of the round's model file saved at `path` (a shape space or a calibration,
+    read back by `load`) when it was built from `inputs` and still reads back as that version; None: build it
+    (again)."""
     old = read_json(info_path)
     if old and old.get("inputs") == inputs and path.is_file():
         try:
-            if load_shape_space(path).version == old["version"]:
+            if load(path).version == old["version"]:
                 return old
         except (OSError, ValueError):
             pass  # unreadable: built again

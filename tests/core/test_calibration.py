@@ -27,7 +27,7 @@ def test_calibration_learns_an_error_the_registrations_make_alike():
     truths = body_registrations(160, 40, rank=12, seed=1)
     space = fit_shape_space(truths[:60], k=6)
     registrations = _shrunk(truths, space, 0.5, rng)
-    calibration = fit_calibration(registrations[:60], truths[:60], truths[:60], components=20)
+    calibration = fit_calibration(registrations[:60], truths[:60], components=20)
     assert calibration.active and calibration.space.n_components == 20
     held_out = registrations[60:]
     calibrated = np.array([calibration.apply(x) for x in held_out])
@@ -39,18 +39,18 @@ def test_calibration_of_errors_the_shape_does_not_predict_is_none():
     rng = np.random.default_rng(2)
     truths = body_registrations(40, 40, rank=12, seed=3)
     registrations = truths + rng.normal(0.0, 0.005, truths.shape)  # scan-specific noise only
-    calibration = fit_calibration(registrations, truths, truths, components=20)
+    calibration = fit_calibration(registrations, truths, components=20)
     assert not calibration.active  # the outer leave-one-out finds nothing that beats no calibration
     np.testing.assert_array_equal(calibration.apply(registrations[0]), registrations[0])
     with pytest.raises(ValueError, match="shape"):
-        fit_calibration(registrations[:, :10], truths, truths, components=20)
+        fit_calibration(registrations[:, :10], truths, components=20)
 
 
 def test_a_saved_calibration_reads_back_and_a_damaged_one_is_refused(tmp_path):
     rng = np.random.default_rng(0)
     truths = body_registrations(60, 40, rank=12, seed=1)
     space = fit_shape_space(truths, k=6)
-    calibration = fit_calibration(_shrunk(truths, space, 0.5, rng), truths, truths, components=20)
+    calibration = fit_calibration(_shrunk(truths, space, 0.5, rng), truths, components=20)
     path = save_calibration(calibration, tmp_path / "calibration.npz")
     again = load_calibration(path)
     assert again.version == calibration.version and again.active

@@ -11,7 +11,10 @@ principal directions of the round's manual registrations to its error T - X (T t
 
 fitted by `pose_correction.fit_pose_correction` (f's pose correction: the same two-part ridge, its weights chosen
 by exact leave-one-out, kept only where an outer leave-one-out beats no correction, so a round with too few pairs
-to learn from gets none).
+to learn from gets none). That leave-one-out holds out the pair's registration, not its manual registration's
+share of the principal directions, so it is a little optimistic: at paper scale it reports RMS 1.80 -> 1.70 cm
+where rebuilding the directions without the held-out pair gives 1.73 (docs/BENCHMARKS.md, "What is left after
+the calibration").
 
 Its training registrations must err as a new scan's do (`cross_fitted_registrations`): each of f's training
 pairs is registered from its X0 (fitted with a space that has not seen it: the round's for R_DEFORM, the round's

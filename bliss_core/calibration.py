@@ -40,7 +40,7 @@ from bliss_core.fit import FitModel
 from bliss_core.njf_inputs import correction_features
 from bliss_core.pose_correction import PoseCorrection, fit_pose_correction
 from bliss_core.register import refine
-from bliss_core.shape_space import ShapeSpace, fit_shape_space, project, widen_shape_space
+from bliss_core.shape_space import ShapeSpace, Widening, fit_shape_space, project, widen_shape_space
 
 __all__ = ["Calibration", "CalibrationError", "CalibrationPair", "cross_fitted_registrations", "fit_calibration",
            "load_calibration", "save_calibration"]
@@ -132,13 +132,17 @@ def cross_fitted_registrations(model, pairs: list[CalibrationPair]) -> np.ndarra
     residuals = np.array([p.target - p.x0 for p in pairs], np.float64)
     refit = fit_pose_correction(features, residuals)  # f's own pose correction, and each pair's without it
     loo = refit.loo if refit.loo is not None else np.zeros_like(residuals)
-    deform = [(p.scan_id, p.target) for p in pairs if p.space is None]
+    deform_rows = {i: j for j, i in enumerate(i for i, p in enumerate(pairs) if p.space is None)}  # R_DEFORM's
+    deform_verts = np.array([pairs[i].target for i in deform_rows], np.float64).reshape(-1, *fit_model.mean.shape)
+    widening = Widening(fit_model.space, deform_verts, cfg.residual_components)
     out = []
     for i, pair in enumerate(pairs):
         deformed = model.deformer.deform(model.template, pair.x0, pair.pose, pair.points)
         verts = deformed.verts - refit.evaluate(features[i]).reshape(-1, 3) + loo[i]
-        others = np.array([t for s, t in deform if s != pair.scan_id], np.float64).reshape(-1, *fit_model.mean.shape)
-        space = widen_shape_space(pair.space or fit_model.space, others, cfg.residual_components)
+        if pair.space is None:  # the round's space, widened by the other R_DEFORM registrations
+            space = widening.space(without=deform_rows[i])
+        else:  # its leave-one-out space, widened by all of R_DEFORM's
+            space = widen_shape_space(pair.space, deform_verts, cfg.residual_components)
         final_model = fit_model if space is fit_model.space else FitModel(model.template, space, cfg.fit)
         refined = refine(final_model, verts, deformed.pose, pair.points, cfg.final_fit, model.offset_solver,
                          ScanIndex(pair.points), fallback=(pair.x0, pair.pose, pair.fit_chamfer_mm))

@@ -8,6 +8,7 @@ from bliss_core.errors import ConfigError
 from bliss_core.shape_space import (
     ShapeSpace,
     ShapeSpaceError,
+    Widening,
     fit_shape_space,
     load_shape_space,
     project,
@@ -334,3 +335,34 @@ def test_widening_adds_what_the_space_misses_of_other_registrations():
     assert widen_shape_space(space, others[:0], 8) is space
     with pytest.raises(ConfigError, match="shape"):
         widen_shape_space(space, others[:, :10], 8)
+
+
+def test_widening_without_one_is_the_widening_of_the_others():
+    verts = body_registrations(60, 30, rank=40, seed=5)
+    space = fit_shape_space(verts[:20], k=5)
+    others = verts[20:45]
+    widening = Widening(space, others, 8)
+    for i in (0, 7, 24):
+        fast = widening.space(without=i)
+        direct = _svd_widening(space, np.delete(others, i, axis=0), 8)
+        assert fast.n_components == 13 and fast.n_train == 44
+        np.testing.assert_allclose(fast.stddev, direct.stddev, rtol=1e-9)
+        np.testing.assert_allclose(fast.explained_variance_ratio, direct.explained_variance_ratio, rtol=1e-9)
+        # the same directions, up to each one's sign
+        np.testing.assert_allclose(np.abs((fast.components * direct.components).sum(1)), 1.0, atol=1e-9)
+    # with none left out it is widen_shape_space
+    np.testing.assert_allclose(widening.space().stddev, widen_shape_space(space, others, 8).stddev, rtol=1e-12)
+    np.testing.assert_allclose(widening.space().stddev, _svd_widening(space, others, 8).stddev, rtol=1e-9)
+    # one registration, left out: nothing to widen by
+    assert Widening(space, others[:1], 8).space(without=0) is space
+
+
+def _svd_widening(space, verts, k):
+    """The widening by a full SVD of the residuals, the definition `Widening` computes faster."""
+    residuals = (verts - reconstruct(space, project(space, verts))).reshape(len(verts), -1)
+    _, sing, comps = np.linalg.svd(residuals, full_matrices=False)
+    total = ((verts.reshape(len(verts), -1) - space.mean.reshape(-1)) ** 2).sum()
+    return ShapeSpace(mean=space.mean, components=np.concatenate([space.components, comps[:k]]),
+                      stddev=np.concatenate([space.stddev, sing[:k] / np.sqrt(len(verts))]),
+                      explained_variance_ratio=np.concatenate([space.explained_variance_ratio, sing[:k] ** 2 / total]),
+                      n_train=space.n_train + len(verts))

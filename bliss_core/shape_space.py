@@ -334,13 +334,16 @@ class Widening:
         """The widened space from all the registrations, or from all but the one at index `without`."""
         rows = np.arange(len(self.residuals))
         if without is not None:
+            if not 0 <= without < len(rows):
+                raise ConfigError(f"without must index one of the {len(rows)} registrations, got {without!r}.")
             rows = rows[rows != without]
         n = len(rows)
         if self.k == 0 or n == 0:
             return self.base
         m = min(self.k + _OVERSAMPLE, n)
-        q = _top_eigvecs(self.gram[np.ix_(rows, rows)], m)  # (n, m)
-        _, sing, comps = np.linalg.svd(q.T @ self.residuals[rows], full_matrices=False)  # (m,), (m, D)
+        q = np.zeros((len(self.residuals), m))  # (N, m), zero in the row left out: no copy of the residuals
+        q[rows] = _top_eigvecs(self.gram[np.ix_(rows, rows)], m)
+        _, sing, comps = np.linalg.svd(q.T @ self.residuals, full_matrices=False)  # (m,), (m, D)
         keep = min(self.k, int((sing > _RANK_RTOL * sing[0]).sum()) if sing[0] > 0 else 0)
         if keep == 0:
             return self.base

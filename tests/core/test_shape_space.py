@@ -355,6 +355,8 @@ def test_widening_without_one_is_the_widening_of_the_others():
     np.testing.assert_allclose(widening.space().stddev, _svd_widening(space, others, 8).stddev, rtol=1e-9)
     # one registration, left out: nothing to widen by
     assert Widening(space, others[:1], 8).space(without=0) is space
+    with pytest.raises(ConfigError, match="index one of the 25"):
+        widening.space(without=25)
 
 
 def _svd_widening(space, verts, k):

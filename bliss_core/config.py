@@ -193,7 +193,7 @@ class BlissConfig:
         vertex; without `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the
         space alone; without `fit.fine_shape_prior_scale`, the betas let go in the fine stage like the pose;
         without `pca_pairs`, f from R_DEFORM alone; without `njf.correction_shape`, f's pose correction from the
-        pose alone."""
+        pose alone; without `njf.patience`, f trained every epoch."""
         data = dict(data)
         data.setdefault("pca_pairs", False)  # f learned from R_DEFORM alone before the setting
         data.setdefault("final_fit", {"enabled": False})
@@ -213,6 +213,7 @@ class BlissConfig:
         if isinstance(data.get("njf"), Mapping):
             data["njf"] = dict(data["njf"])
             data["njf"].setdefault("correction_shape", False)  # f's correction read the pose alone
+            data["njf"].setdefault("patience", None)  # and f trained every epoch
         return cls.from_dict(data)
 
     @classmethod
@@ -253,6 +254,8 @@ class BlissConfig:
         data = {k: v for k, v in self.to_dict().items() if k not in RUN_CONTROL_FIELDS}
         data["njf"].pop("threads", None)  # speed only
         data["njf"].pop("device", None)
+        if data["njf"]["patience"] is None or not self.trains:
+            del data["njf"]["patience"]  # every epoch, or no f: as versions before training stopped early hashed it
         if not data["njf"]["correction_shape"] or not self.trains:
             del data["njf"]["correction_shape"]  # the pose alone, or no f: as versions before the setting hashed it
         if not data["final_fit"]["enabled"]:

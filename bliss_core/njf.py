@@ -48,7 +48,8 @@ jacobian_loss_weight * mean_t |P_t B_t - J_t(X) B_t|_F^2 (tangent-restricted Jac
 
 Training (`train_njf`): AdamW, one pair per step, cosine decay of the learning rate, and early stopping: a
 seeded validation_fraction of the pairs is held out and the weights of the epoch with the lowest validation
-loss are returned (the starting weights when no epoch beats them); why, measured: docs/BENCHMARKS.md.
+loss are returned (the starting weights when no epoch beats them), and training ends `patience` epochs after
+the last new best; why, measured: docs/BENCHMARKS.md.
 
 Modules: `njf_config` (NJFConfig), `njf_inputs` (prepare_sample: the features above), `pose_correction`,
 `njf_network` (the network, forward pass and loss), this one (train_njf, predict), `njf_checkpoint` (save and
@@ -124,12 +125,12 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     samples: Samples with targets (`prepare_sample(..., target=X, config=config)`); a seeded
     config.validation_fraction of them is held out to pick the best epoch (early stopping; epoch 0, the
     starting weights, counts too: when no epoch lowers the held-out loss, the fresh model (X' = X0) or the
-    warm start is returned). init_state: None
+    warm start is returned; training stops after config.patience epochs without a new best). init_state: None
     (fresh weights from config.seed; feature statistics from these samples), or a previous NJFModel or its
     state_dict to warm start from (its feature statistics are kept). history: loss, vertex_loss,
     jacobian_loss (per-epoch means over the training pairs), validation_loss (per epoch, empty without
     held-out pairs), initial_validation_loss (before the first epoch, with held-out pairs), best_epoch
-    (1-based; 0: the starting weights were kept), seconds (wall, whole training),
+    (1-based; 0: the starting weights were kept), epochs (run), seconds (wall, whole training),
     seconds_per_step (median), steps, n_train, n_validation, device, threads. Deterministic for a seed on the CPU with a fixed thread count.
     """
     from tqdm.auto import tqdm
@@ -195,6 +196,8 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
                 if val < best[0]:
                     best = (val, epoch + 1, {k: v.detach().clone() for k, v in model.state_dict().items()})
             bar.set_postfix(postfix)
+            if held_out and config.patience is not None and epoch + 1 - best[1] >= config.patience:
+                break  # `patience` epochs without a new best: the rest would most likely not find one
         bar.close()
         optimizer.zero_grad(set_to_none=True)  # the returned model holds no stale gradients
         if best[2] is not None:
@@ -202,6 +205,7 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     model.to("cpu").eval()
     history.update(seconds=time.perf_counter() - t_start, seconds_per_step=float(statistics.median(step_times)),
                    steps=len(step_times), best_epoch=best[1] if held_out else config.epochs,
+                   epochs=len(history["loss"]),
                    n_train=len(train), n_validation=len(held_out), device=str(device), threads=config.threads,
                    **correction_info)
     return model, history

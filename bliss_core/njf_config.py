@@ -57,6 +57,13 @@ class NJFConfig:
     to keep the weights of the epoch with the lowest validation loss, or the starting weights when no epoch
     beats them (early stopping: with tens of pairs the network over-fits long trainings). 0: train on all
     pairs and keep the last epoch. Range [0, 1). Why 0.3: docs/BENCHMARKS.md."""
+    patience: int | None = 12
+    """Training stops once this many epochs in a row have not lowered the held-out loss (with held-out pairs;
+    the weights kept are those of the best epoch either way, so only a later new best is given up). None: all
+    `epochs`. On round-1 pairs of three collections (12 trainings, several seeds) the best of 40 epochs came at
+    0-27, new bests at most 9 epochs apart in 11 of them and 13 in one (a held-out loss 0.6 % lower); at 12, the
+    default seeds train 16 epochs at paper scale (126 s against 384 s), 12 on the demo and 25 on heads, and keep
+    the weights they kept before (docs/BENCHMARKS.md, "f's training stops when it stops learning")."""
     seed: int = 0
     """Seeds the weights, the order of the pairs and the scan / vertex subsamples."""
     threads: int | None = 1
@@ -102,6 +109,9 @@ class NJFConfig:
             raise ConfigError(f"NJFConfig.validation_fraction must be in [0, 1), got {self.validation_fraction!r}.")
         if not (isinstance(self.lr_final_ratio, (int, float)) and 0 < self.lr_final_ratio <= 1):
             raise ConfigError(f"NJFConfig.lr_final_ratio must be in (0, 1], got {self.lr_final_ratio!r}.")
+        if self.patience is not None and (not isinstance(self.patience, (int, np.integer))
+                                          or isinstance(self.patience, bool) or self.patience < 1):
+            raise ConfigError(f"NJFConfig.patience must be None or a positive integer, got {self.patience!r}.")
         if self.threads is not None and (not isinstance(self.threads, (int, np.integer)) or self.threads < 1):
             raise ConfigError(f"NJFConfig.threads must be None or a positive integer, got {self.threads!r}.")
         if not isinstance(self.correction_shape, bool):

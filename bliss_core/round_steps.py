@@ -324,13 +324,16 @@ def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version
     version = njf_checkpoint_version(paths.njf)
     history = dict(loss_first=hist["loss"][0], loss_last=hist["loss"][-1], steps=hist["steps"],
                    seconds=hist["seconds"], seconds_per_step=hist["seconds_per_step"],
-                   best_epoch=hist.get("best_epoch"), validation_loss=(hist.get("validation_loss") or [None])[-1],
+                   best_epoch=hist.get("best_epoch"), epochs=hist.get("epochs"),
+                   validation_loss=(hist.get("validation_loss") or [None])[-1],
+                   initial_validation_loss=hist.get("initial_validation_loss"),
+                   validation_losses=hist.get("validation_loss") or [],
                    **{k: hist[k] for k in ("correction_ridge_weight", "correction_translation_ridge_weight",
                                            "correction_loo_rmse_cm", "x0_rmse_cm") if k in hist})
     write_json(paths.njf_info, dict(version=version, inputs=inputs, history=history, path=str(paths.njf)))
     log.info(f"round {number}: deformation model trained on {len(samples)} pairs in {hist['seconds']:.0f} s, "
-             f"loss {hist['loss'][0]:.3g} -> {hist['loss'][-1]:.3g}"
-             + (f" (warm start from round {warm[2]})" if warm else ""))
+             f"loss {hist['loss'][0]:.3g} -> {hist['loss'][-1]:.3g}, {hist['epochs']} epochs, the weights of epoch "
+             f"{hist['best_epoch']} kept" + (f" (warm start from round {warm[2]})" if warm else ""))
     return version, history, False
 
 

@@ -65,7 +65,7 @@ class TestBlissConfig:
         its round.json) ran without it, and without the cap on g's shape steps: it keeps the digest it had; the
         default settings now include both, and g's coarse stage at a subset of the model's vertices."""
         old = {k: v for k, v in BlissConfig().to_dict().items() if k not in ("final_fit", "pca_pairs")}
-        old["njf"] = {k: v for k, v in old["njf"].items() if k != "correction_shape"}
+        old["njf"] = {k: v for k, v in old["njf"].items() if k not in ("correction_shape", "patience")}
         old["fit"] = {k: v for k, v in old["fit"].items()
                       if k not in ("max_shape_step", "coarse_vertices", "retry_chamfer_mm", "bone_length_sd",
                                   "fine_shape_prior_scale")}
@@ -94,7 +94,7 @@ class TestBlissConfig:
         del two_passes["final_fit"]["first_pose_iterations"]  # rounds recorded before the setting
         del two_passes["final_fit"]["residual_components"]  # (and before the final fit's own space)
         del two_passes["final_fit"]["calibration_components"]  # (and before the calibration)
-        two_passes["njf"] = {k: v for k, v in two_passes["njf"].items() if k != "correction_shape"}
+        two_passes["njf"] = {k: v for k, v in two_passes["njf"].items() if k not in ("correction_shape", "patience")}
         before_retry = {k: v for k, v in two_passes.items() if k != "pca_pairs"}
         before_retry["fit"] = {k: v for k, v in before_retry["fit"].items()
                                if k not in ("retry_chamfer_mm", "bone_length_sd", "fine_shape_prior_scale")}
@@ -130,23 +130,29 @@ class TestBlissConfig:
         assert BlissConfig().final_fit.passes == 1 and BlissConfig().njf.correction_shape
         # and a round recorded before the first pose step of the final fit had its own number of iterations
         # (sessions 13-15: the default settings then) keeps the digest it had
-        same_steps = dict(one_pass, njf=BlissConfig().to_dict()["njf"])
+        same_steps = dict(one_pass, njf={k: v for k, v in BlissConfig().to_dict()["njf"].items() if k != "patience"})
         assert BlissConfig.recorded(same_steps).digest() == "5d1b741449a2f8c4"
         assert BlissConfig.recorded(same_steps).final_fit.first_pose_iterations is None
         assert BlissConfig().final_fit.first_pose_iterations == 4
         # and a round recorded before the final fit had a space of its own (session 15's defaults)
         own_first_step = BlissConfig().to_dict()
         del own_first_step["final_fit"]["residual_components"], own_first_step["final_fit"]["calibration_components"]
+        del own_first_step["njf"]["patience"]
         assert BlissConfig.recorded(own_first_step).digest() == "d188fd6e4b3ae9f9"
         assert BlissConfig.recorded(own_first_step).residual_components == 0
         # and a round recorded before the calibration of the registrations (sessions 16-17's defaults)
         own_space = BlissConfig().to_dict()
-        del own_space["final_fit"]["calibration_components"]
+        del own_space["final_fit"]["calibration_components"], own_space["njf"]["patience"]
         assert BlissConfig.recorded(own_space).digest() == "8becacac1d9a4daf"
         assert BlissConfig.recorded(own_space).calibration_components == 0
         assert BlissConfig().residual_components == 32 and BlissConfig().calibration_components == 200
         assert BlissConfig(deformer="none").calibration_components == 0  # no f: no pairs to learn it from
-        assert BlissConfig().digest() == "866c53a0cafa640d"
+        # and a round recorded before f's training stopped early (sessions 18-19's defaults)
+        every_epoch = BlissConfig().to_dict()
+        del every_epoch["njf"]["patience"]
+        assert BlissConfig.recorded(every_epoch).digest() == "866c53a0cafa640d"
+        assert BlissConfig.recorded(every_epoch).njf.patience is None and BlissConfig().njf.patience == 12
+        assert BlissConfig().digest() == "a06a2508bec9d464"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

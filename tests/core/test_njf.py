@@ -232,6 +232,24 @@ def test_validation_keeps_starting_weights_when_no_epoch_helps(sphere):
         np.testing.assert_allclose(pred, x0, atol=1e-12)
 
 
+def test_training_stops_patience_epochs_after_the_last_best(sphere):
+    """The held-out pair of the test above: no epoch beats the starting weights, so with patience 2 training
+    ends after epoch 2 with the same model that all 6 epochs give."""
+    pairs = scaled_pairs(sphere, 4)
+    held = njf.split_validation(list(range(4)), 0.25, np.random.default_rng(0))[1]
+    pairs[held[0]] = (pairs[held[0]][0], pairs[held[0]][1], pairs[held[0]][0])  # target = X0
+    runs = {}
+    for patience in (2, None):
+        cfg = tiny_config(epochs=6, validation_fraction=0.25, patience=patience)
+        samples = [njf_inputs.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in pairs]
+        runs[patience] = (samples, *njf.train_njf(sphere, samples, cfg, progress=False))
+    (samples, early, h2), (_, full, h_all) = runs[2], runs[None]
+    assert h2["epochs"] == 2 and h2["steps"] == 6 and len(h2["validation_loss"]) == 2 and h2["best_epoch"] == 0
+    assert h_all["epochs"] == 6 and h_all["steps"] == 18 and h_all["best_epoch"] == 0
+    for a, b in zip(njf.predict(early, sphere, samples), njf.predict(full, sphere, samples)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_training_needs_targets(sphere):
     x0, scan, _ = make_pairs(sphere, 1)[0]
     sample = njf_inputs.prepare_sample(sphere, x0, scan, config=tiny_config())
@@ -307,7 +325,8 @@ def test_prepare_sample_is_deterministic_and_does_not_mutate(sphere):
 @pytest.mark.parametrize("change", [dict(width=0), dict(depth=-1), dict(epochs=1.5), dict(lr=0.0),
                                     dict(lr_final_ratio=0.0), dict(threads=0), dict(device="tpu"),
                                     dict(vertex_loss_weight=-1.0), dict(vertex_loss_weight=0, jacobian_loss_weight=0),
-                                    dict(max_offset_m=float("nan")), dict(n_neighbours=True)])
+                                    dict(max_offset_m=float("nan")), dict(n_neighbours=True), dict(patience=0),
+                                    dict(patience=True)])
 def test_config_validation(change):
     with pytest.raises(ConfigError):
         njf_config.NJFConfig(**change)

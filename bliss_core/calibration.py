@@ -122,11 +122,14 @@ class CalibrationPair:
     space: ShapeSpace | None = None
 
 
-def cross_fitted_registrations(model, pairs: list[CalibrationPair]) -> np.ndarray:
+def cross_fitted_registrations(model, pairs: list[CalibrationPair], known=None, on_registration=None) -> np.ndarray:
     """(N, V, 3): each pair's scan registered as a new scan would be by the round's `model` (`models.RoundModel`,
     its deformer the NJF trained on exactly these pairs): from its X0, by f with the pair's leave-one-out pose
     correction in place of f's own, and by the final fit in the space its X0 was fitted with, widened by the
-    R_DEFORM registrations but its own (module doc)."""
+    R_DEFORM registrations but its own (module doc). `known`: {scan_id: (V, 3)} registrations of these same
+    pairs and model computed before (not fitted again); `on_registration(scan_id, verts)` is called with each
+    one fitted here, as it is done (so that a caller can keep them)."""
+    known = known or {}
     fit_model, cfg = model.fit_model, model.config
     features = np.array([correction_features(p.pose, p.x0, fit_model.space, cfg.njf) for p in pairs])
     residuals = np.array([p.target - p.x0 for p in pairs], np.float64)
@@ -137,6 +140,9 @@ def cross_fitted_registrations(model, pairs: list[CalibrationPair]) -> np.ndarra
     widening = Widening(fit_model.space, deform_verts, cfg.residual_components)
     out = []
     for i, pair in enumerate(pairs):
+        if pair.scan_id in known:
+            out.append(np.asarray(known[pair.scan_id], np.float64))
+            continue
         deformed = model.deformer.deform(model.template, pair.x0, pair.pose, pair.points)
         verts = deformed.verts - refit.evaluate(features[i]).reshape(-1, 3) + loo[i]
         if pair.space is None:  # the round's space, widened by the other R_DEFORM registrations
@@ -147,6 +153,8 @@ def cross_fitted_registrations(model, pairs: list[CalibrationPair]) -> np.ndarra
         refined = refine(final_model, verts, deformed.pose, pair.points, cfg.final_fit, model.offset_solver,
                          ScanIndex(pair.points), fallback=(pair.x0, pair.pose, pair.fit_chamfer_mm))
         out.append(refined.verts)
+        if on_registration is not None:
+            on_registration(pair.scan_id, refined.verts)
     return np.array(out).reshape(len(pairs), *fit_model.mean.shape)
 
 

@@ -8,6 +8,8 @@ it, so a rerun of an interrupted round skips the work that is done. `log` is whe
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import time
 from pathlib import Path
@@ -22,7 +24,7 @@ from bliss_core.errors import ConfigError, WorkspaceError
 from bliss_core.models import model_version, njf_checkpoint_version, template_content_digest
 from bliss_core.plan import RoundPlan, plan_round
 from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
-                                    sha256_arrays, utc_now, write_json)
+                                    save_npz, sha256_arrays, utc_now, write_json)
 from bliss_core.selection import usable_pairs
 from bliss_core.workspace import check_workspace_template, workspace_template
 from bliss_core.workspace_repair import snapshot_round
@@ -256,7 +258,16 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
         points = np.asarray(subsample_points(load_scan(ws, p["scan_id"]).points), np.float64)
         calibration_pairs.append(CalibrationPair(p["scan_id"], a["x0"], a["pose"], a["target"],
                                                  float(p["fit_chamfer_mm"]), points, space))
-    registrations = cross_fitted_registrations(model, calibration_pairs)
+    # each cross-fitted registration is kept as it is done, keyed by all the inputs: a crash resumes here
+    key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
+    known = {}
+    for p in calibration_pairs:
+        found = load_candidate(paths.cross_fitted(p.scan_id), dict(scan_id=p.scan_id, inputs=key))
+        if found:
+            known[p.scan_id] = found[1]["verts"]
+    registrations = cross_fitted_registrations(
+        model, calibration_pairs, known,
+        lambda scan_id, verts: save_npz(paths.cross_fitted(scan_id), dict(scan_id=scan_id, inputs=key), verts=verts))
     calibration = fit_calibration(registrations, np.array([p.target for p in calibration_pairs], np.float64),
                                   cfg.calibration_components)
     version = calibration.version if calibration.active else None
@@ -269,7 +280,8 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
                                             zero_rmse_cm=100 * c.zero_rmse_m))
     (log or _LOG).info(
         f"round {number}: calibration of the registrations from {len(calibration_pairs)} cross-fitted "
-        f"registrations, in {calibration.space.n_components} directions of their manual ones: "
+        f"registrations" + (f" ({len(known)} of them kept from before)" if known else "")
+        + f", in {calibration.space.n_components} directions of their manual ones: "
         + (f"RMS error {100 * c.zero_rmse_m:.2f} -> {100 * c.loo_rmse_m:.2f} cm (leave-one-out), version {version}"
            if version else "none kept (it did not beat no calibration under leave-one-out)")
         + f" ({time.perf_counter() - t0:.0f} s)")

@@ -2,7 +2,8 @@
 
 `RoundPaths` names them: round.json (config, plan, status), pca.npz / pca.json (the shape space and its
 inputs), njf.safetensors / njf.json (the trained NJF, the one deformer that trains), model.json (the round's model
-version), pairs/<scan_id>.npz (training pairs of f), candidates/<scan_id>.npz (per-scan results). Every file is
+version), pairs/<scan_id>.npz (training pairs of f), calibration_pairs/<scan_id>.npz (their cross-fitted
+registrations), candidates/<scan_id>.npz (per-scan results). Every file is
 written atomically; a stored result is found again by its meta record (`load_candidate`).
 """
 
@@ -88,6 +89,11 @@ class RoundPaths:
 
     def candidate(self, scan_id: str) -> Path:
         return self.dir / "candidates" / f"{scan_id}.npz"
+
+    def cross_fitted(self, scan_id: str) -> Path:
+        """A training pair's cross-fitted registration, the calibration's input (kept so that learning the
+        calibration resumes after a crash)."""
+        return self.dir / "calibration_pairs" / f"{scan_id}.npz"
 
 
 def utc_now() -> str:

@@ -281,6 +281,39 @@ def test_a_pair_from_r_pca_is_fitted_with_a_space_that_has_not_seen_it(tiny_work
     assert read_json(RoundPaths.of(Workspace.open(ws), 1).final_space_info)["k"] == 9
 
 
+def test_learning_the_calibration_resumes_from_the_registrations_it_kept(tiny_workspace, tmp_path, template_file):
+    """Each cross-fitted registration is kept as it is done: after a crash only the missing ones are fitted."""
+    from bliss_core.workspace import Workspace
+
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF)).to_dict()
+    plan = start_round.fn(str(ws), 1, cfg, template_file)
+    rebuild_pca.fn(str(ws), 1, plan["r_pca"])
+    pairs = [prepare_pair.fn(str(ws), 1, s) for s in plan["r_deform"][:2]]
+    pairs.append(prepare_pair.fn(str(ws), 1, plan["pca_pairs"][0], leave_one_out=True))
+    model = retrain_deformer.fn(str(ws), 1, pairs)
+    paths = RoundPaths.of(Workspace.open(ws), 1)
+    info = read_json(paths.calibration_info)
+    assert info["n_registrations"] == 3
+    kept = [paths.cross_fitted(p["scan_id"]) for p in pairs]
+    assert all(k.is_file() for k in kept)
+    # a crash after two of the three: the calibration and the third registration were never written
+    paths.calibration_info.unlink()
+    paths.calibration.unlink(missing_ok=True)
+    lost = load_candidate(kept[2])[1]["verts"]
+    kept[2].unlink()
+    stamps = [k.stat().st_mtime_ns for k in kept[:2]]
+    again = retrain_deformer.fn(str(ws), 1, pairs)
+    assert again["model_version"] == model["model_version"] and read_json(paths.calibration_info) == info
+    assert [k.stat().st_mtime_ns for k in kept[:2]] == stamps  # read back, not fitted again
+    np.testing.assert_array_equal(load_candidate(kept[2])[1]["verts"], lost)  # fitted again, alike
+    # registrations of other inputs (another model, other pairs) are not taken for these
+    np.savez(kept[0], meta=np.array('{"scan_id": "x", "inputs": "other"}'), verts=np.zeros_like(lost))
+    paths.calibration_info.unlink()
+    paths.calibration.unlink(missing_ok=True)
+    assert retrain_deformer.fn(str(ws), 1, pairs)["model_version"] == model["model_version"]
+
+
 def test_a_failed_fit_is_never_accepted():
     """Issue 16, item 4: a registration whose fit failed is not accepted, whatever its score."""
     from tasks import prune_scan

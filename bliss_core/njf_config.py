@@ -60,8 +60,8 @@ class NJFConfig:
     patience: int | None = 12
     """Training stops once this many epochs in a row have not lowered the held-out loss (with held-out pairs;
     the weights kept are those of the best epoch either way, so only a later new best is given up). None: all
-    `epochs`. On round-1 pairs of three collections (12 trainings, several seeds) the best of 40 epochs came at
-    0-27, new bests at most 9 epochs apart in 11 of them and 13 in one (a held-out loss 0.6 % lower); at 12, the
+    `epochs`. On round-1 pairs of three collections (14 trainings, several seeds) the best of 40 epochs came at
+    0-27, new bests at most 9 epochs apart in 13 of them and 13 in one (a held-out loss 0.6 % lower); at 12, the
     default seeds train 16 epochs at paper scale (126 s against 384 s), 12 on the demo and 25 on heads, and keep
     the weights they kept before (docs/BENCHMARKS.md, "f's training stops when it stops learning")."""
     seed: int = 0

@@ -315,7 +315,7 @@ class Widening:
     drops row and column i of G. The top eigenvectors Q of that Gram matrix span the leading left singular
     vectors, and the SVD of the small Q^T R (as `fit_shape_space`'s Rayleigh-Ritz step) gives orthonormal
     components and their singular values to float64 accuracy: N widenings cost one N x D product and N small
-    eigenproblems instead of N SVDs of (N - 1, D) (at N = 500, about 0.2 s instead of 2.6 s each)."""
+    eigenproblems instead of N SVDs of (N - 1, D) (at N = 500, 0.17 s instead of 2.8-4.5 s each: benchmarks/bm_widening.py)."""
 
     def __init__(self, space: ShapeSpace, verts, k: int):
         x = np.asarray(verts, np.float64)
@@ -348,13 +348,13 @@ class Widening:
         if keep == 0:
             return self.base
         total_var = float(self.sq_norms[rows].sum())
-        space = self.base
+        base = self.base
         return ShapeSpace(
-            mean=space.mean,
-            components=np.concatenate([space.components, comps[:keep]]),
-            stddev=np.concatenate([space.stddev, sing[:keep] / np.sqrt(n)]),
-            explained_variance_ratio=np.concatenate([space.explained_variance_ratio, sing[:keep] ** 2 / total_var]),
-            n_train=space.n_train + n,
+            mean=base.mean,
+            components=np.concatenate([base.components, comps[:keep]]),
+            stddev=np.concatenate([base.stddev, sing[:keep] / np.sqrt(n)]),
+            explained_variance_ratio=np.concatenate([base.explained_variance_ratio, sing[:keep] ** 2 / total_var]),
+            n_train=base.n_train + n,
         )
 
 

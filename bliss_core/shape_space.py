@@ -315,7 +315,8 @@ class Widening:
     drops row and column i of G. The top eigenvectors Q of that Gram matrix span the leading left singular
     vectors, and the SVD of the small Q^T R (as `fit_shape_space`'s Rayleigh-Ritz step) gives orthonormal
     components and their singular values to float64 accuracy: N widenings cost one N x D product and N small
-    eigenproblems instead of N SVDs of (N - 1, D) (at N = 500, 0.17 s instead of 2.8-4.5 s each: benchmarks/bm_widening.py)."""
+    eigenproblems instead of N SVDs of (N - 1, D) (at N = 500, 0.17 s instead of 2.8-4.5 s each:
+    benchmarks/bm_widening.py)."""
 
     def __init__(self, space: ShapeSpace, verts, k: int):
         x = np.asarray(verts, np.float64)

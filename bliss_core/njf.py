@@ -61,8 +61,10 @@ Dimension letters: V vertices, F faces, P scan points, C face features, B batch.
 from __future__ import annotations
 
 import contextlib
+import os
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -119,7 +121,7 @@ def _check_samples(system, samples, config: NJFConfig, need_target: bool) -> lis
 
 
 def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None = None, init_state=None,
-              progress: bool = True):
+              progress: bool = True, resume: tuple[Path, str] | None = None):
     """Train f on pairs (X0, S_X) -> X. Returns (model in eval mode on the CPU, history).
 
     samples: Samples with targets (`prepare_sample(..., target=X, config=config)`); a seeded
@@ -130,8 +132,16 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     state_dict to warm start from (its feature statistics are kept). history: loss, vertex_loss,
     jacobian_loss (per-epoch means over the training pairs), validation_loss (per epoch, empty without
     held-out pairs), initial_validation_loss (before the first epoch, with held-out pairs), best_epoch
-    (1-based; 0: the starting weights were kept), epochs (run), seconds (wall, whole training),
+    (1-based; 0: the starting weights were kept), epochs (run), resumed_after_epoch (0: not resumed),
+    seconds (wall, since this call began),
     seconds_per_step (median), steps, n_train, n_validation, device, threads. Deterministic for a seed on the CPU with a fixed thread count.
+
+    resume: None, or (path, key) with `key` a digest of everything the training depends on (its samples,
+    config and warm start): the training's whole state (weights, optimizer, learning rate, random streams, the
+    best epoch so far, history) is written to `path` after every epoch, and a training that finds a state of
+    the same key there goes on after its epoch, to the same result as a training never stopped. A state of
+    another key, or one that does not read back, is ignored (and overwritten). The caller removes the file once
+    it has kept the model.
     """
     from tqdm.auto import tqdm
 
@@ -166,12 +176,24 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
         history = {"loss": [], "vertex_loss": [], "jacobian_loss": [], "validation_loss": []}
         step_times = []
         best = (np.inf, 0, None)  # (validation loss, epoch, state)
-        if held_out:  # epoch 0: the starting weights (X' = X0 when fresh) stay unless an epoch beats them
+        saved = _read_training_state(resume)
+        if saved is not None:  # go on after the epoch the state was written at
+            model.load_state_dict(saved["model"])
+            optimizer.load_state_dict(saved["optimizer"])
+            schedule.load_state_dict(saved["schedule"])
+            rng.bit_generator.state = saved["rng"]
+            generator.set_state(saved["generator"])
+            history, step_times = saved["history"], saved["step_times"]
+            best = (saved["best_loss"], saved["best_epoch"], saved["best_state"])
+        elif held_out:  # epoch 0: the starting weights (X' = X0 when fresh) stay unless an epoch beats them
             best = (validation_loss(model, system, held_out, config, device), 0,
                     {k: v.detach().clone() for k, v in model.state_dict().items()})
             history["initial_validation_loss"] = best[0]
-        bar = tqdm(range(config.epochs), desc="njf", unit="epoch", disable=not progress, leave=False)
+        first = len(history["loss"])
+        bar = tqdm(range(first, config.epochs), desc="njf", unit="epoch", disable=not progress, leave=False)
         for epoch in bar:
+            if held_out and config.patience is not None and epoch - best[1] >= config.patience:
+                break  # `patience` epochs without a new best: the rest would most likely not find one
             model.train()
             order = rng.permutation(len(train))
             sums = np.zeros(3)
@@ -196,8 +218,10 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
                 if val < best[0]:
                     best = (val, epoch + 1, {k: v.detach().clone() for k, v in model.state_dict().items()})
             bar.set_postfix(postfix)
-            if held_out and config.patience is not None and epoch + 1 - best[1] >= config.patience:
-                break  # `patience` epochs without a new best: the rest would most likely not find one
+            _write_training_state(resume, dict(
+                model=model.state_dict(), optimizer=optimizer.state_dict(), schedule=schedule.state_dict(),
+                rng=rng.bit_generator.state, generator=generator.get_state(), history=history,
+                step_times=step_times, best_loss=best[0], best_epoch=best[1], best_state=best[2]))
         bar.close()
         optimizer.zero_grad(set_to_none=True)  # the returned model holds no stale gradients
         if best[2] is not None:
@@ -205,10 +229,44 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     model.to("cpu").eval()
     history.update(seconds=time.perf_counter() - t_start, seconds_per_step=float(statistics.median(step_times)),
                    steps=len(step_times), best_epoch=best[1] if held_out else config.epochs,
-                   epochs=len(history["loss"]),
+                   epochs=len(history["loss"]), resumed_after_epoch=first if saved is not None else 0,
                    n_train=len(train), n_validation=len(held_out), device=str(device), threads=config.threads,
                    **correction_info)
     return model, history
+
+
+def _read_training_state(resume: tuple[Path, str] | None) -> dict | None:
+    """The training state saved at resume = (path, key) under the same key, or None (none, another key, or a
+    file that does not read back: the training starts from its beginning)."""
+    if resume is None or not Path(resume[0]).is_file():
+        return None
+    try:
+        state = torch.load(resume[0], map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - a torn or foreign file: train from the start, and overwrite it
+        return None
+    return state if isinstance(state, dict) and state.get("key") == resume[1] else None
+
+
+def _write_training_state(resume: tuple[Path, str] | None, state: dict) -> None:
+    """Write the training state (tensors moved to the CPU) to resume = (path, key), atomically."""
+    if resume is None:
+        return
+    path, key = Path(resume[0]), resume[1]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    torch.save(dict(_on_cpu(state), key=key), partial)
+    os.replace(partial, path)
+
+
+def _on_cpu(value):
+    """`value` with every tensor in it (nested dicts, lists, tuples) copied to the CPU."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if isinstance(value, dict):
+        return {k: _on_cpu(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_on_cpu(v) for v in value)
+    return value
 
 
 def split_validation(samples: list, fraction: float, rng: np.random.Generator) -> tuple[list, list]:

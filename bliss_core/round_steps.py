@@ -331,21 +331,27 @@ def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version
                                                  target=arrays["target"], pose=arrays["pose"], space=space,
                                                  config=cfg.njf))
     init = njf_checkpoint.load_checkpoint(warm[0], system) if warm else None
-    model, hist = njf.train_njf(system, samples, cfg.njf, init_state=init, progress=False)
+    # the training's state is kept after every epoch, keyed by its inputs: a crash resumes it there
+    key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
+    model, hist = njf.train_njf(system, samples, cfg.njf, init_state=init, progress=False,
+                                resume=(paths.njf_training, key))
     njf_checkpoint.save_checkpoint(model, model.config, paths.njf)
     version = njf_checkpoint_version(paths.njf)
     history = dict(loss_first=hist["loss"][0], loss_last=hist["loss"][-1], steps=hist["steps"],
                    seconds=hist["seconds"], seconds_per_step=hist["seconds_per_step"],
                    best_epoch=hist.get("best_epoch"), epochs=hist.get("epochs"),
+                   resumed_after_epoch=hist["resumed_after_epoch"],
                    validation_loss=(hist.get("validation_loss") or [None])[-1],
                    initial_validation_loss=hist.get("initial_validation_loss"),
                    validation_losses=hist.get("validation_loss") or [],
                    **{k: hist[k] for k in ("correction_ridge_weight", "correction_translation_ridge_weight",
                                            "correction_loo_rmse_cm", "x0_rmse_cm") if k in hist})
     write_json(paths.njf_info, dict(version=version, inputs=inputs, history=history, path=str(paths.njf)))
+    paths.njf_training.unlink(missing_ok=True)
     log.info(f"round {number}: deformation model trained on {len(samples)} pairs in {hist['seconds']:.0f} s, "
              f"loss {hist['loss'][0]:.3g} -> {hist['loss'][-1]:.3g}, {hist['epochs']} epochs, the weights of epoch "
-             f"{hist['best_epoch']} kept" + (f" (warm start from round {warm[2]})" if warm else ""))
+             f"{hist['best_epoch']} kept" + (f" (warm start from round {warm[2]})" if warm else "")
+             + (f" (resumed after epoch {hist['resumed_after_epoch']})" if hist["resumed_after_epoch"] else ""))
     return version, history, False
 
 

@@ -63,6 +63,11 @@ class RoundPaths:
         return self.dir / "njf.json"
 
     @property
+    def njf_training(self) -> Path:
+        """The NJF training's state after its latest epoch, while it trains (so that a crash resumes it)."""
+        return self.dir / "njf.training.pt"
+
+    @property
     def final_space(self) -> Path:
         """The final fit's shape space: the round's widened by what it misses of R_DEFORM (rounds that train f)."""
         return self.dir / "final_space.npz"

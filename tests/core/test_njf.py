@@ -250,6 +250,54 @@ def test_training_stops_patience_epochs_after_the_last_best(sphere):
         np.testing.assert_array_equal(a, b)
 
 
+class Crash(Exception):
+    pass
+
+
+def test_a_stopped_training_resumes_to_the_same_model(sphere, tmp_path, monkeypatch):
+    """A training killed after its third epoch and started again with the same key goes on from there: the
+    same weights, losses and held-out losses as a training never stopped (every random stream in play: the
+    held-out split, the batch order and the feature noise). Another key starts from the beginning."""
+    cfg = tiny_config(epochs=6, validation_fraction=0.25, batch_size=2, feature_noise=0.1, patience=None)
+    samples = [njf_inputs.prepare_sample(sphere, x0, scan, target, config=cfg) for x0, scan, target in scaled_pairs(sphere, 5)]
+    whole, h_whole = njf.train_njf(sphere, samples, cfg, progress=False)
+    path = tmp_path / "njf.training.pt"
+    write, written = njf._write_training_state, []
+
+    def write_then_crash(resume, state):
+        write(resume, state)
+        written.append(len(state["history"]["loss"]))
+        if len(written) == 3:
+            raise Crash
+
+    monkeypatch.setattr(njf, "_write_training_state", write_then_crash)
+    with pytest.raises(Crash):
+        njf.train_njf(sphere, samples, cfg, progress=False, resume=(path, "key-a"))
+    monkeypatch.setattr(njf, "_write_training_state", write)
+    assert written == [1, 2, 3] and path.is_file()
+    resumed, h_resumed = njf.train_njf(sphere, samples, cfg, progress=False, resume=(path, "key-a"))
+    assert state_equal(resumed.state_dict(), whole.state_dict())
+    for key in ("loss", "vertex_loss", "jacobian_loss", "validation_loss", "initial_validation_loss", "best_epoch",
+                "epochs", "steps"):
+        assert h_resumed[key] == h_whole[key], key
+    assert h_resumed["epochs"] == 6 and h_resumed["steps"] == 12
+
+    # the state now holds all six epochs: the same key gives the same model at once, another key retrains
+    again, h_again = njf.train_njf(sphere, samples, cfg, progress=False, resume=(path, "key-a"))
+    assert state_equal(again.state_dict(), whole.state_dict()) and h_again["loss"] == h_whole["loss"]
+    other, h_other = njf.train_njf(sphere, samples, dataclasses.replace(cfg, seed=1),
+                                   progress=False, resume=(path, "key-b"))
+    assert h_other["epochs"] == 6 and not state_equal(other.state_dict(), whole.state_dict())
+
+
+def test_a_torn_training_state_is_ignored(sphere, samples, trained, tmp_path):
+    path = tmp_path / "njf.training.pt"
+    path.write_bytes(b"not a torch file")
+    model, history = njf.train_njf(sphere, samples, tiny_config(), progress=False, resume=(path, "k"))
+    assert state_equal(model.state_dict(), trained[0].state_dict()) and history["loss"] == trained[1]["loss"]
+    assert torch.load(path, weights_only=True)["key"] == "k"  # overwritten by the training's own state
+
+
 def test_training_needs_targets(sphere):
     x0, scan, _ = make_pairs(sphere, 1)[0]
     sample = njf_inputs.prepare_sample(sphere, x0, scan, config=tiny_config())

@@ -314,6 +314,47 @@ def test_learning_the_calibration_resumes_from_the_registrations_it_kept(tiny_wo
     assert retrain_deformer.fn(str(ws), 1, pairs)["model_version"] == model["model_version"]
 
 
+def test_a_crash_in_fs_training_resumes_after_the_last_epoch_it_kept(tiny_workspace, tmp_path, template_file,
+                                                                      monkeypatch):
+    """f's training keeps its state after every epoch (rounds/NNN/njf.training.pt): a round killed after epoch 2
+    goes on from epoch 3, to the model that a training never stopped gives, and the state is then removed."""
+    from bliss_core import njf
+    from bliss_core.workspace import Workspace
+
+    class Killed(Exception):
+        pass
+
+    cfg = BlissConfig.from_dict(dict(k=8, njf=dict(SMALL_NJF, epochs=4, validation_fraction=0.25,
+                                                   patience=None))).to_dict()
+    results = {}
+    for name in ("whole", "killed"):
+        ws = copy_workspace(tiny_workspace[0], tmp_path / name)
+        plan = start_round.fn(str(ws), 1, cfg, template_file)
+        rebuild_pca.fn(str(ws), 1, plan["r_pca"])
+        pairs = [prepare_pair.fn(str(ws), 1, s) for s in plan["r_deform"][:3]]
+        pairs.append(prepare_pair.fn(str(ws), 1, plan["pca_pairs"][0], leave_one_out=True))
+        paths = RoundPaths.of(Workspace.open(ws), 1)
+        if name == "killed":
+            write = njf._write_training_state
+
+            def write_then_kill(resume, state):
+                write(resume, state)
+                if len(state["history"]["loss"]) == 2:
+                    raise Killed
+
+            monkeypatch.setattr(njf, "_write_training_state", write_then_kill)
+            with pytest.raises(Killed):
+                retrain_deformer.fn(str(ws), 1, pairs)
+            monkeypatch.setattr(njf, "_write_training_state", write)
+            assert paths.njf_training.is_file() and not paths.njf.exists()
+        results[name] = (retrain_deformer.fn(str(ws), 1, pairs), read_json(paths.njf_info)["history"])
+        assert not paths.njf_training.exists()
+    (whole, h_whole), (killed, h_killed) = results["whole"], results["killed"]
+    assert killed["njf_version"] == whole["njf_version"] and killed["model_version"] == whole["model_version"]
+    assert h_killed["validation_losses"] == h_whole["validation_losses"] and h_killed["epochs"] == 4
+    assert h_killed["resumed_after_epoch"] == 2 and h_whole["resumed_after_epoch"] == 0
+
+
 def test_a_failed_fit_is_never_accepted():
     """Issue 16, item 4: a registration whose fit failed is not accepted, whatever its score."""
     from tasks import prune_scan

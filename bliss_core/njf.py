@@ -132,9 +132,9 @@ def train_njf(system: poisson.PoissonSystem, samples, config: NJFConfig | None =
     state_dict to warm start from (its feature statistics are kept). history: loss, vertex_loss,
     jacobian_loss (per-epoch means over the training pairs), validation_loss (per epoch, empty without
     held-out pairs), initial_validation_loss (before the first epoch, with held-out pairs), best_epoch
-    (1-based; 0: the starting weights were kept), epochs (run), resumed_after_epoch (0: not resumed),
-    seconds (wall, since this call began),
-    seconds_per_step (median), steps, n_train, n_validation, device, threads. Deterministic for a seed on the CPU with a fixed thread count.
+    (1-based; 0: the starting weights were kept), epochs (run), resumed_after_epoch (0: not resumed), seconds
+    (wall, since this call began), seconds_per_step (median), steps, n_train, n_validation, device, threads.
+    Deterministic for a seed on the CPU with a fixed thread count.
 
     resume: None, or (path, key) with `key` a digest of everything the training depends on (its samples,
     config and warm start): the training's whole state (weights, optimizer, learning rate, random streams, the

@@ -185,7 +185,7 @@ def _load_config(args, template: str | None = None):
         if not isinstance(data, dict):
             raise ConfigError(f"config file {path} must hold a mapping of settings")
     flags = dict(k=args.k, k_max=args.k_max, bliss_weight=args.bliss_weight, max_workers=args.workers,
-                 threshold_ceiling_mm=args.ceiling_mm, rounds=args.rounds)
+                 threshold_ceiling_mm=args.ceiling_mm, acceptance=args.acceptance, rounds=args.rounds)
     data.update({k: v for k, v in flags.items() if v is not None})
     if getattr(args, "deformer", None):
         data["deformer"] = args.deformer
@@ -503,6 +503,9 @@ def _config_flags(q) -> None:
     q.add_argument("--bliss-weight", type=float, help="weight in the PCA of a registration BLiSS accepted, relative "
                    "to a manual one, (0, 1] (default 1, the paper's plain PCA)")
     q.add_argument("--workers", type=int, help="scans registered in parallel (default: one per core)")
+    q.add_argument("--acceptance", choices=["outliers", "paper"],
+                   help="how a round's threshold is set: 'outliers' (default: every registration but the outliers "
+                        "of the round's scores) or 'paper' (the paper's best score + spread)")
     q.add_argument("--ceiling-mm", type=float, help="absolute cap of the acceptance threshold, mm (default 20)")
     q.add_argument("--njf-epochs", type=int, help="training epochs of the deformation model per round")
     q.add_argument("--deformer", choices=["none", "njf", "displacement", "edge"],

@@ -17,6 +17,7 @@ from typing import Any, Mapping
 
 from bliss_core.checks import is_int, is_number
 from bliss_core.errors import ConfigError
+from bliss_core.selection import ACCEPTANCE_RULES
 from bliss_core.final_fit import FinalFitConfig
 from bliss_core.fit_config import FitConfig
 from bliss_core.njf_config import NJFConfig
@@ -68,8 +69,12 @@ class BlissConfig:
     """The deformation model f, one of DEFORMERS: "none" (PCA only: X' = X0, nothing trained), "njf" (trained
     each round on R_DEFORM), "displacement" or "edge" (`baselines.register_nonrigid` with its default settings;
     nothing trained)."""
+    acceptance: str = "outliers"
+    """How a round's threshold on the scores D is set, one of `selection.ACCEPTANCE_RULES`: "outliers" (every
+    registration but the outliers of the round's scores, th = median(D) + 3 * 1.4826 MAD(D)) or "paper" (the
+    paper's th = min(D) + std(D)). Measured: docs/BENCHMARKS.md, "Which registrations the space learns from"."""
     threshold_ceiling_mm: float = 20.0
-    """Absolute cap of the acceptance threshold (Chamfer, mm): th = min(min(D) + std(D), ceiling)."""
+    """Absolute cap of the acceptance threshold (Chamfer, mm): th = min(the rule's threshold, ceiling)."""
     chamfer_trim_fraction: float = 0.0
     """Share of the scan points farthest from the registration left out of the score (outliers), [0, 1)."""
     njf_warm_start: bool = False
@@ -109,6 +114,8 @@ class BlissConfig:
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.deformer not in DEFORMERS:
             raise ConfigError(f"deformer must be one of {DEFORMERS}, got {self.deformer!r}")
+        if self.acceptance not in ACCEPTANCE_RULES:
+            raise ConfigError(f"acceptance must be one of {ACCEPTANCE_RULES}, got {self.acceptance!r}")
         if not is_number(self.threshold_ceiling_mm) or self.threshold_ceiling_mm <= 0:
             raise ConfigError(f"threshold_ceiling_mm must be a positive number of millimetres, got "
                               f"{self.threshold_ceiling_mm!r}")
@@ -193,9 +200,10 @@ class BlissConfig:
         vertex; without `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the
         space alone; without `fit.fine_shape_prior_scale`, the betas let go in the fine stage like the pose;
         without `pca_pairs`, f from R_DEFORM alone; without `njf.correction_shape`, f's pose correction from the
-        pose alone; without `njf.patience`, f trained every epoch."""
+        pose alone; without `njf.patience`, f trained every epoch; without `acceptance`, the paper's threshold."""
         data = dict(data)
         data.setdefault("pca_pairs", False)  # f learned from R_DEFORM alone before the setting
+        data.setdefault("acceptance", "paper")  # and a round accepted by the paper's threshold
         data.setdefault("final_fit", {"enabled": False})
         if isinstance(data["final_fit"], Mapping):
             data["final_fit"] = dict(data["final_fit"])
@@ -273,6 +281,9 @@ class BlissConfig:
             del data["k_max"]  # k fixed: as versions before a growing space hashed it
         if data["bliss_weight"] == 1:
             del data["bliss_weight"]  # the plain PCA: as versions before the weights hashed it
+        # the acceptance rule decides which registrations the next round's space learns from, and that space's
+        # version keys it there; this round's model and results do not depend on it
+        del data["acceptance"]
         if not data["pca_pairs"] or not self.trains:
             del data["pca_pairs"]  # f from R_DEFORM alone, or no f to train: as versions before the setting
         if data["fit"]["max_shape_step"] is None:

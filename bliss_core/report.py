@@ -18,6 +18,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from bliss_core.selection import describe_threshold
+
 __all__ = ["machine_info", "markdown_table", "render_error_maps", "render_histogram_png", "render_histograms",
            "render_lines", "render_scans_png", "render_shape_modes", "write_round_report", "write_mesh_ply"]
 
@@ -304,8 +306,8 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
         f"- shape space of {row.get('k')} components built from **{row['n_pca']}** registrations; deformation model "
         f"from {model.get('n_pairs', row['n_deform'])} pairs ({row['n_deform']} of R_DEFORM)",
         f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
-        f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = best {_fmt(th['min_mm'], 'mm')} + spread "
-        f"{_fmt(th['std_mm'], 'mm')}{cap}",
+        f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = "
+        + (describe_threshold(th) if th.get("n_scores") else "none (no scan was scored)") + cap,
         f"- held-out v2v (the paper's, centred): PCA only {length('v2v_centred_pca_cm')}, {registered} "
         f"{length('v2v_centred_cm')}; posed registration in the scan's frame {length('posed_v2v_cm')}; raw "
         f"canonical {length('v2v_pca_cm')} / {length('v2v_cm')}"

@@ -7,7 +7,8 @@ thing a scheduler changes here (builtin `map`, a thread pool's `map`, ...).
    (and R_PCA's manual ones, X0 from a space without X)
 3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)         register_and_score (per scan)
    (and, where ground truth exists, the eval split)          scan_steps.evaluate_scan (per scan)
-4. th = min(D) + std(D) (capped); accept D < th              round_threshold, decide (per scan)
+4. th = median(D) + 3 MAD (or min(D) + std(D)), capped   round_threshold, decide (per scan)
+   accept D < th
    -> scores, candidates, registrations, rounds tables       round_steps.commit_round, report.write_round_report
 """
 
@@ -73,7 +74,7 @@ def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, te
     clock.record(timings)
 
     scores.sort(key=lambda s: s["scan_id"])  # 4. threshold, accept, commit
-    th = round_threshold(scores, cfg.threshold_ceiling_mm, log=log)
+    th = round_threshold(scores, cfg.threshold_ceiling_mm, cfg.acceptance, log=log)
     decisions = [decide(s, th["threshold_mm"]) for s in scores]
     timings = clock.record(timings)  # this attempt's and the earlier ones' (a resumed round did work before)
     row = commit_round(ws, number, plan, decisions, th, timings, log=log)
@@ -86,9 +87,9 @@ def register_and_score(ws, number: int, scan_id: str, *, models: ModelCache | No
     return score_scan(ws, number, register_scan(ws, number, scan_id, models=models, log=log), log=log)
 
 
-def round_threshold(scores: Iterable[dict], ceiling_mm: float, *, log=None) -> dict:
-    """The round's threshold (`selection.threshold`) over the scores' chamfer_mm, as a dict; logs it, and the
-    scans that could not be registered (they stay pending)."""
+def round_threshold(scores: Iterable[dict], ceiling_mm: float, rule: str, *, log=None) -> dict:
+    """The round's threshold (`selection.threshold` under `rule`) over the scores' chamfer_mm, as a dict; logs
+    it, and the scans that could not be registered (they stay pending)."""
     scores = list(scores)
     log = log or _LOG
     failed = [s["scan_id"] for s in scores if s.get("status", "ok") not in ("ok", "fit_failed")]
@@ -98,12 +99,11 @@ def round_threshold(scores: Iterable[dict], ceiling_mm: float, *, log=None) -> d
     if fit_failed:
         log.warning(f"the fit of {len(fit_failed)} scan(s) failed (not one standing person in A-pose?): never "
                     f"accepted, they stay pending: {fit_failed[:10]}")
-    th = threshold([s.get("chamfer_mm", math.nan) for s in scores], ceiling_mm)
+    th = threshold([s.get("chamfer_mm", math.nan) for s in scores], ceiling_mm, rule)
     if th.n_scores == 0:
         log.warning("no scan could be scored this round: nothing will be accepted")
     else:
-        log.info(f"acceptance threshold {th.threshold_mm:.2f} mm: best score {th.min_mm:.2f} mm + spread "
-                 f"{th.std_mm:.2f} mm over {th.n_scores} scans"
+        log.info(f"acceptance threshold {th.threshold_mm:.2f} mm: {th.describe()}, over {th.n_scores} scans"
                  + (f", capped at the ceiling of {th.ceiling_mm:g} mm" if th.capped else ""))
     return th.to_dict()
 

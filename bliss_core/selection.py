@@ -1,5 +1,13 @@
 """Which results a round keeps: training pairs of f whose fit succeeded, the acceptance threshold, and the
-acceptance of a candidate into R_PCA (paper Algorithm 1, line 21, plus an absolute ceiling)."""
+acceptance of a candidate into R_PCA (paper Algorithm 1, line 21, plus an absolute ceiling).
+
+Two rules set the threshold over a round's scores D (Chamfer to the scan, mm), `ACCEPTANCE_RULES`:
+- "outliers" (the default): th = median(D) + 3 * 1.4826 * MAD(D), every registration but the outliers of its
+  round's scores (for normal scores, 3 standard deviations above the median). The score hardly ranks
+  registrations by their true error, and the space g fits with is better for all of them than for the few the
+  paper's rule keeps: measured in docs/BENCHMARKS.md, "Which registrations the space learns from".
+- "paper": th = min(D) + std(D), the paper's Algorithm 1.
+Both are capped at an absolute ceiling."""
 
 from __future__ import annotations
 
@@ -13,7 +21,13 @@ import numpy as np
 from bliss_core.checks import is_number
 from bliss_core.errors import ConfigError
 
-__all__ = ["Threshold", "accept", "fit_status", "pair_usable", "threshold", "usable_pairs"]
+__all__ = ["ACCEPTANCE_RULES", "OUTLIER_MADS", "Threshold", "accept", "describe_threshold", "fit_status",
+           "pair_usable", "threshold", "usable_pairs"]
+
+ACCEPTANCE_RULES = ("outliers", "paper")
+OUTLIER_MADS = 3.0
+"""The "outliers" rule's threshold: this many robust standard deviations (1.4826 MAD) above the median score."""
+_MAD_TO_SD = 1.4826  # MAD * this estimates the standard deviation of normal scores
 
 
 def pair_usable(fit_chamfer_mm: float, max_fit_chamfer_mm: float) -> bool:
@@ -38,7 +52,8 @@ def usable_pairs(pairs: Sequence[Mapping], max_fit_chamfer_mm: float) -> tuple[l
 
 @dataclass(frozen=True)
 class Threshold:
-    """The acceptance threshold of a round (mm): min(min(D) + std(D), ceiling_mm), NaN without any score."""
+    """The acceptance threshold of a round (mm) under `rule` (module doc), capped at `ceiling_mm`; NaN without
+    any score. min_mm, std_mm, median_mm and mad_mm describe the round's finite scores."""
 
     threshold_mm: float
     min_mm: float
@@ -46,23 +61,42 @@ class Threshold:
     ceiling_mm: float
     capped: bool
     n_scores: int
+    rule: str
+    median_mm: float
+    mad_mm: float
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def describe(self) -> str:
+        return describe_threshold(self.to_dict())
 
-def threshold(scores: Iterable[float], ceiling_mm: float) -> Threshold:
-    """th = min(D) + std(D) (population std) over the finite scores, capped at `ceiling_mm` (paper Algorithm 1,
-    line 21, plus the cap). NaN when there is no finite score: nothing is accepted."""
+
+def describe_threshold(th: Mapping) -> str:
+    """How a threshold (`Threshold.to_dict`) came about, in words: "best score 6.13 mm + spread 0.56 mm" (the
+    paper's rule; also a threshold recorded before the rules, without "rule"), or the outlier rule's."""
+    if th.get("rule") == "outliers":
+        return (f"median score {th['median_mm']:.2f} mm + {OUTLIER_MADS:g} x {_MAD_TO_SD * th['mad_mm']:.2f} mm "
+                f"(1.4826 MAD): every registration but the outliers")
+    return f"best score {th['min_mm']:.2f} mm + spread {th['std_mm']:.2f} mm"
+
+
+def threshold(scores: Iterable[float], ceiling_mm: float, rule: str) -> Threshold:
+    """The threshold of `rule` (module doc) over the finite scores (mm), capped at `ceiling_mm`. NaN when there
+    is no finite score: nothing is accepted."""
     if not is_number(ceiling_mm) or ceiling_mm <= 0:
         raise ConfigError(f"ceiling_mm must be a positive number, got {ceiling_mm!r}")
+    if rule not in ACCEPTANCE_RULES:
+        raise ConfigError(f"unknown acceptance rule {rule!r}; choose one of {', '.join(ACCEPTANCE_RULES)}")
     d = np.asarray([s for s in scores if s is not None], dtype=np.float64)
     d = d[np.isfinite(d)]
     if d.size == 0:
-        return Threshold(math.nan, math.nan, math.nan, float(ceiling_mm), False, 0)
-    lo, sd = float(d.min()), float(d.std())
-    th = lo + sd
-    return Threshold(min(th, float(ceiling_mm)), lo, sd, float(ceiling_mm), th > ceiling_mm, int(d.size))
+        return Threshold(math.nan, math.nan, math.nan, float(ceiling_mm), False, 0, rule, math.nan, math.nan)
+    lo, sd, median = float(d.min()), float(d.std()), float(np.median(d))
+    mad = float(np.median(np.abs(d - median)))
+    th = lo + sd if rule == "paper" else median + OUTLIER_MADS * _MAD_TO_SD * mad
+    return Threshold(min(th, float(ceiling_mm)), lo, sd, float(ceiling_mm), th > ceiling_mm, int(d.size), rule,
+                     median, mad)
 
 
 def accept(chamfer_mm: float, threshold_mm: float) -> bool:

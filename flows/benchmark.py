@@ -150,7 +150,8 @@ def _write_png(png: bytes, path: Path) -> Path:
 @task(name="prepare_arm", task_run_name="prepare-arm-{arm_name}", **_NO_CACHE)
 def prepare_arm(workspace: str, arm_dir: str, arm_name: str, setup: str, fraction: float, config: dict) -> dict:
     """The arm's workspace: scans/ and truth/ linked to the collection's, tables copied and re-split for the
-    arm. Kept as it is when it exists with the same setup (rounds resume in it). Returns the arm's config
+    arm. Kept as it is when it exists with the same setup (rounds resume in it, with the settings it was
+    prepared with, read as the version that wrote them ran: `BlissConfig.recorded`). Returns the arm's config
     (k lowered to |R_PCA| - 1 when the arm starts from fewer registrations)."""
     src = Workspace.open(workspace)
     arm = Path(arm_dir)
@@ -161,7 +162,7 @@ def prepare_arm(workspace: str, arm_dir: str, arm_name: str, setup: str, fractio
         if old.get("setup_key") != setup_key:
             raise WorkspaceError(f"{arm} was prepared for another setup ({old.get('setup_key')}); delete the folder "
                                  "to prepare it again")
-        return old["config"]
+        return BlissConfig.recorded(old["config"]).to_dict()
     arm.mkdir(parents=True, exist_ok=True)
     for sub in ("scans", "truth"):
         link = arm / sub

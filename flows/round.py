@@ -6,7 +6,8 @@ there), each per-scan step mapped as a task over the scans.
    (and R_PCA's manual ones, X0 from a space without X)
 3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)     register_scan -> score_scan (per scan)
    (and, where ground truth exists, the eval split)      evaluate_scan (per scan)
-4. th = min(D) + std(D) (capped); accept D < th          compute_threshold, prune_scan (per scan)
+4. th = median(D) + 3 MAD, or min(D) + std(D) (capped);  compute_threshold, prune_scan (per scan)
+   accept D < th
    -> scores, candidates, registrations, rounds tables   commit_round
 
 Per-scan tasks run on the flow's task runner (a bounded thread pool by default). Every result is keyed by
@@ -102,7 +103,7 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
                           f"(rerun to retry them; finished scans are kept): {crashed[:3]}")
 
     scores.sort(key=lambda s: s["scan_id"])  # 4. threshold, prune, commit
-    th = compute_threshold(scores, cfg.threshold_ceiling_mm)
+    th = compute_threshold(scores, cfg.threshold_ceiling_mm, cfg.acceptance)
     decisions = _results(prune_scan.map(scores, unmapped(th["threshold_mm"])))
     timings = clock.record(timings)  # this attempt's and the earlier ones' (a resumed round did work before)
     if clock.n_attempts > 1:

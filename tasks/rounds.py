@@ -41,9 +41,9 @@ def retrain_deformer(workspace: str, number: int, pairs: list[dict]) -> dict:
 
 
 @task(name="compute_threshold", task_run_name="compute-threshold", **NO_CACHE_OPTIONS)
-def compute_threshold(scores: list[dict], ceiling_mm: float) -> dict:
-    """th = min(D) + std(D) over the round's scores, capped at `ceiling_mm` (`round.round_threshold`)."""
-    return core_round.round_threshold(scores, ceiling_mm, log=logger())
+def compute_threshold(scores: list[dict], ceiling_mm: float, rule: str) -> dict:
+    """The acceptance threshold of `rule` over the round's scores, capped at `ceiling_mm` (`round.round_threshold`)."""
+    return core_round.round_threshold(scores, ceiling_mm, rule, log=logger())
 
 
 @task(name="commit_round", task_run_name="commit-round-{number}", **IO_RETRIES, **NO_CACHE_OPTIONS)

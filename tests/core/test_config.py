@@ -53,6 +53,16 @@ class TestBlissConfig:
         assert BlissConfig(bliss_weight=1.0).digest() == BlissConfig().digest()
         assert BlissConfig(bliss_weight=0.1).digest() != BlissConfig().digest()
 
+    def test_the_acceptance_rule_defaults_to_outliers_and_keys_no_digest(self):
+        """The rule only decides which registrations the next round's space learns from (that space's version
+        keys it); a round recorded before the rules accepted by the paper's threshold."""
+        assert BlissConfig().acceptance == "outliers"
+        assert BlissConfig(acceptance="paper").digest() == BlissConfig().digest()
+        before_rules = {k: v for k, v in BlissConfig().to_dict().items() if k != "acceptance"}
+        assert BlissConfig.recorded(before_rules).acceptance == "paper"
+        with pytest.raises(ConfigError, match="acceptance must be one of"):
+            BlissConfig(acceptance="best")
+
     def test_not_a_mapping_is_refused(self):
         with pytest.raises(ConfigError):
             BlissConfig.coerce([1, 2])

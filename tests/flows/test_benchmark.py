@@ -66,7 +66,11 @@ def test_table2_has_every_method_with_set_sizes_and_finite_errors(benchmarked):
     assert t2.loc["full_annotation", "n_u"] == 0
     # 50 %: 6 + 2 manual registrations, the other 8 join U
     assert t2.loc["label_50", "n_pca_start"] == 6 and t2.loc["label_50", "n_u"] == 14
-    assert t2.loc["pca_njf", "rounds"] == 2 and t2.loc["baseline_edge", "rounds"] == 1
+    # the outlier rule accepts every pending scan of the main arm in round 1 (none of its 6 scores is an
+    # outlier), so its bootstrap stops there with nothing pending, one round short of the tiny scale's two
+    rounds = pd.read_parquet(ws / "reports" / "benchmark" / "rounds.parquet").set_index("arm")
+    assert rounds.loc["pca_njf", "n_pending"] == rounds.loc["pca_njf", "n_accepted"] == 6
+    assert t2.loc["pca_njf", "rounds"] == 1 and t2.loc["baseline_edge", "rounds"] == 1
     for col in ("v2v_cm", "v2v_median_cm", "v2p_cm"):
         assert t2[col].map(math.isfinite).all() and (t2[col] > 0).all(), col
 
@@ -199,3 +203,24 @@ def test_table2s_pca_only_is_x0_of_the_pca_njf_arms_space_as_in_the_paper():
     improving = next(t for t in targets(rows, rounds, pd.DataFrame()) if "improving" in t["target"])
     assert improving["met"] is True and improving["measured"] == "1.900 -> 1.800"
     assert "1.900 -> 1.950" in improving["note"]  # the other arm's X0, shown beside
+
+
+def test_an_arm_resumes_with_the_settings_it_was_prepared_with(tiny_workspace, tmp_path):
+    """An arm prepared before the acceptance rules (no `acceptance` in its arm.json) resumes under the paper's
+    rule, as it ran; a new arm takes the default, and the settings it is given."""
+    import json
+
+    from bliss_core.config import BlissConfig
+    from flows.benchmark import prepare_arm
+
+    src = str(tiny_workspace[0])
+    arm = tmp_path / "arm"
+    config = prepare_arm.fn(src, str(arm), "pca_njf", "as_is", 1.0, BlissConfig().to_dict())
+    assert config["acceptance"] == "outliers"
+    info = json.loads((arm / "arm.json").read_text())
+    del info["config"]["acceptance"]  # as session 20's arms were written
+    (arm / "arm.json").write_text(json.dumps(info))
+    assert prepare_arm.fn(src, str(arm), "pca_njf", "as_is", 1.0, BlissConfig().to_dict())["acceptance"] == "paper"
+    other = prepare_arm.fn(src, str(tmp_path / "other"), "pca_njf", "as_is", 1.0,
+                           BlissConfig(acceptance="paper", k=8).to_dict())
+    assert other["acceptance"] == "paper" and other["k"] == 8

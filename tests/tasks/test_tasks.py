@@ -34,7 +34,7 @@ def pca_round(tiny_workspace, tmp_path_factory, template_file):
     model = retrain_deformer.fn(str(ws), 1, [])
     regs = [register_scan.fn(str(ws), 1, s) for s in plan["pending"]]
     scores = [score_scan.fn(str(ws), 1, r) for r in regs]
-    th = compute_threshold.fn(scores, 20.0)
+    th = compute_threshold.fn(scores, 20.0, "paper")
     decisions = [prune_scan.fn(s, th["threshold_mm"]) for s in scores]
     row = commit_round.fn(str(ws), 1, plan, decisions, th, {"total": 1.0})
     return dict(ws=ws, plan=plan, pca=pca, model=model, regs=regs, scores=scores, th=th, decisions=decisions,

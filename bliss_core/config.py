@@ -17,10 +17,10 @@ from typing import Any, Mapping
 
 from bliss_core.checks import is_int, is_number
 from bliss_core.errors import ConfigError
-from bliss_core.selection import ACCEPTANCE_RULES
 from bliss_core.final_fit import FinalFitConfig
 from bliss_core.fit_config import FitConfig
 from bliss_core.njf_config import NJFConfig
+from bliss_core.selection import ACCEPTANCE_RULES
 
 __all__ = ["BlissConfig", "DEFORMERS", "RUN_CONTROL_FIELDS", "TASK_RUNNERS", "data_root"]
 

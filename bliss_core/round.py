@@ -7,7 +7,7 @@ thing a scheduler changes here (builtin `map`, a thread pool's `map`, ...).
    (and R_PCA's manual ones, X0 from a space without X)
 3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)         register_and_score (per scan)
    (and, where ground truth exists, the eval split)          scan_steps.evaluate_scan (per scan)
-4. th = median(D) + 3 MAD, or min(D) + std(D) (capped);  round_threshold, decide (per scan)
+4. th = median(D) + 3 MAD, or min(D) + std(D) (capped);      round_threshold, decide (per scan)
    accept D < th
    -> scores, candidates, registrations, rounds tables       round_steps.commit_round, report.write_round_report
 """

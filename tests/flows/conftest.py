@@ -15,9 +15,11 @@ os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
 import numpy as np
 import pytest  # noqa: E402
 
-TEST_CONFIG = dict(k=8, max_workers=2,
+TEST_CONFIG = dict(k=8, max_workers=2, acceptance="paper",
                    njf=dict(width=32, depth=2, code_width=32, n_scan_points=256, n_shape_points=256, epochs=5))
-"""Small enough for the tiny preset (12 registered_pca scans) and for CI on two cores."""
+"""Small enough for the tiny preset (12 registered_pca scans) and for CI on two cores. The paper's acceptance
+rule, so that the tiny preset's 6 pending scans take more than one round (the default rule accepts them all in
+round 1: `test_the_default_rule_accepts_all_but_the_outliers_and_the_bootstrap_ends`)."""
 TIMING_COLUMNS = ("seconds", "seconds_pca", "seconds_deform", "seconds_register", "seconds_total")
 
 

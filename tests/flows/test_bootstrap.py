@@ -87,6 +87,24 @@ def test_each_round_publishes_its_artifacts(bootstrapped):  # noqa: ARG001 - nee
     assert found["ws-round-1-progress"].type == "progress" and float(found["ws-round-1-progress"].data) == 100.0
 
 
+def test_the_default_rule_accepts_all_but_the_outliers_and_the_bootstrap_ends(tiny_workspace, tmp_path):
+    """The default acceptance rule ("outliers": median + 3 x 1.4826 MAD of the round's scores) accepts every
+    pending scan of the tiny preset in round 1 (none of its 6 scores is an outlier), where the paper's rule of
+    the `bootstrapped` run keeps fewer; with nothing pending the bootstrap ends after that round."""
+    from flows import bootstrap
+
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "outliers")
+    result = bootstrap(str(ws), rounds=2, config={k: v for k, v in TEST_CONFIG.items() if k != "acceptance"})
+    assert result["n_rounds"] == 1 and "no scan is pending" in result["stopped"]
+    scores = tables.read_table(ws / "tables" / "scores.parquet", "scores")
+    info = read_json(RoundPaths(ws / "rounds", 1).info)
+    d = scores.chamfer_mm.to_numpy()
+    median = np.median(d)
+    assert scores.threshold_mm.iloc[0] == pytest.approx(median + 3 * 1.4826 * np.median(np.abs(d - median)))
+    assert scores.accepted.all() and len(scores) == 6
+    assert info["config"]["acceptance"] == "outliers"
+
+
 def test_a_finished_bootstrap_is_not_redone(bootstrapped, tmp_path):
     from flows import bootstrap
 

@@ -82,8 +82,12 @@ HEAD = TemplateProfile(
     description="Anny's head and neck (4,200 vertices, no eyeballs or tongue), canonical neutral pose",
     # the final fit at a head's scale: its errors are millimetres and its mesh ~3x finer than the body's, so a
     # 3 mm reach and a stiffer Laplacian; the pose alone (the coefficients with it let the head slide).
-    # At the body's settings it took f's X' from 3.7 to 5.5 mm centred (docs/BENCHMARKS.md, *Heads*)
-    config_defaults={"final_fit": {"radius": 0.003, "laplacian_weight": 10000.0, "fit_betas": False}},
+    # At the body's settings it took f's X' from 3.7 to 5.5 mm centred (docs/BENCHMARKS.md, *Heads*).
+    # f trains every epoch: on heads its first gain over the starting weights can come after more than
+    # NJFConfig.patience epochs (the head demo's f kept epoch 21 of 40; stopped after 12 it kept epoch 0, and the
+    # registration went from 3.50 to 3.71 mm: docs/BENCHMARKS.md, *The head demo under the acceptance rule*)
+    config_defaults={"final_fit": {"radius": 0.003, "laplacian_weight": 10000.0, "fit_betas": False},
+                     "njf": {"patience": None}},
     report_unit="mm")
 
 PROFILES = {p.name: p for p in (BODY, HEAD)}

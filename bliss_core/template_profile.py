@@ -85,9 +85,11 @@ HEAD = TemplateProfile(
     # At the body's settings it took f's X' from 3.7 to 5.5 mm centred (docs/BENCHMARKS.md, *Heads*).
     # f trains every epoch: on heads its first gain over the starting weights can come after more than
     # NJFConfig.patience epochs (the head demo's f kept epoch 21 of 40; stopped after 12 it kept epoch 0, and the
-    # registration went from 3.50 to 3.71 mm: docs/BENCHMARKS.md, *The head demo under the acceptance rule*)
+    # registration went from 3.50 to 3.71 mm). And the paper's acceptance rule: a head's registrations are too
+    # far from their truths, for how little heads differ, to help the space (every one but the outliers in it:
+    # round 2's registration 3.61 mm against 3.53; docs/BENCHMARKS.md, *The head demo under the acceptance rule*)
     config_defaults={"final_fit": {"radius": 0.003, "laplacian_weight": 10000.0, "fit_betas": False},
-                     "njf": {"patience": None}},
+                     "njf": {"patience": None}, "acceptance": "paper"},
     report_unit="mm")
 
 PROFILES = {p.name: p for p in (BODY, HEAD)}

@@ -192,6 +192,7 @@ def test_a_head_workspace_starts_from_its_templates_settings_and_the_users_overr
     assert (head.k, head.final_fit.radius, head.final_fit.laplacian_weight) == (9, 0.01, 10000.0)  # merged
     assert head.final_fit.enabled and not head.final_fit.fit_betas
     assert head.njf.patience is None and BlissConfig().njf.patience == 12  # f trains every epoch on heads
+    assert head.acceptance == "paper" and BlissConfig().acceptance == "outliers"  # and heads accept by the paper
     assert not BlissConfig.coerce({"final_fit": {"enabled": False}}, template="anny-head").final_fit.enabled
     given = BlissConfig()
     assert BlissConfig.coerce(given, template="anny-head") is given  # a whole config is taken as it is

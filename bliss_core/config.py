@@ -72,7 +72,8 @@ class BlissConfig:
     acceptance: str = "outliers"
     """How a round's threshold on the scores D is set, one of `selection.ACCEPTANCE_RULES`: "outliers" (every
     registration but the outliers of the round's scores, th = median(D) + 3 * 1.4826 MAD(D)) or "paper" (the
-    paper's th = min(D) + std(D)). Measured: docs/BENCHMARKS.md, "Which registrations the space learns from"."""
+    paper's th = min(D) + std(D)); anny-head workspaces start from "paper" (`template_profile`). Measured:
+    docs/BENCHMARKS.md, "Which registrations the space learns from"."""
     threshold_ceiling_mm: float = 20.0
     """Absolute cap of the acceptance threshold (Chamfer, mm): th = min(the rule's threshold, ceiling)."""
     chamfer_trim_fraction: float = 0.0

@@ -61,7 +61,6 @@ Dimension letters: V vertices, F faces, P scan points, C face features, B batch.
 from __future__ import annotations
 
 import contextlib
-import os
 import statistics
 import time
 from pathlib import Path
@@ -248,25 +247,13 @@ def _read_training_state(resume: tuple[Path, str] | None) -> dict | None:
 
 
 def _write_training_state(resume: tuple[Path, str] | None, state: dict) -> None:
-    """Write the training state (tensors moved to the CPU) to resume = (path, key), atomically."""
+    """Write the training state to resume = (path, key), atomically (read back onto the CPU)."""
     if resume is None:
         return
-    path, key = Path(resume[0]), resume[1]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    torch.save(dict(_on_cpu(state), key=key), partial)
-    os.replace(partial, path)
+    from bliss_core.tables import atomic_open
 
-
-def _on_cpu(value):
-    """`value` with every tensor in it (nested dicts, lists, tuples) copied to the CPU."""
-    if isinstance(value, torch.Tensor):
-        return value.detach().cpu()
-    if isinstance(value, dict):
-        return {k: _on_cpu(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_on_cpu(v) for v in value)
-    return value
+    with atomic_open(resume[0]) as f:
+        torch.save(dict(state, key=resume[1]), f)
 
 
 def split_validation(samples: list, fraction: float, rng: np.random.Generator) -> tuple[list, list]:

@@ -63,7 +63,8 @@ class NJFConfig:
     `epochs`. On round-1 pairs of three collections (14 trainings, several seeds) the best of 40 epochs came at
     0-27, new bests at most 9 epochs apart in 13 of them and 13 in one (a held-out loss 0.6 % lower); at 12, the
     default seeds train 16 epochs at paper scale (126 s against 384 s), 12 on the demo and 25 on heads, and keep
-    the weights they kept before (docs/BENCHMARKS.md, "f's training stops when it stops learning")."""
+    the weights they kept before (docs/BENCHMARKS.md, "f's training stops when it stops learning"). Heads train
+    every epoch (anny-head's default): on the head demo's collection f's first gain came after epoch 12."""
     seed: int = 0
     """Seeds the weights, the order of the pairs and the scan / vertex subsamples."""
     threads: int | None = 1

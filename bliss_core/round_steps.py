@@ -259,7 +259,7 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
         calibration_pairs.append(CalibrationPair(p["scan_id"], a["x0"], a["pose"], a["target"],
                                                  float(p["fit_chamfer_mm"]), points, space))
     # each cross-fitted registration is kept as it is done, keyed by all the inputs: a crash resumes here
-    key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
+    key = _inputs_key(inputs)
     known = {}
     for p in calibration_pairs:
         found = load_candidate(paths.cross_fitted(p.scan_id), dict(scan_id=p.scan_id, inputs=key))
@@ -286,6 +286,11 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
            if version else "none kept (it did not beat no calibration under leave-one-out)")
         + f" ({time.perf_counter() - t0:.0f} s)")
     return version
+
+
+def _inputs_key(inputs: dict) -> str:
+    """16 hex digits of the sha256 of a step's inputs (JSON): the key of what it keeps while it works."""
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _saved(path: Path, info_path: Path, inputs: dict, load) -> dict | None:
@@ -332,9 +337,8 @@ def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version
                                                  config=cfg.njf))
     init = njf_checkpoint.load_checkpoint(warm[0], system) if warm else None
     # the training's state is kept after every epoch, keyed by its inputs: a crash resumes it there
-    key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
     model, hist = njf.train_njf(system, samples, cfg.njf, init_state=init, progress=False,
-                                resume=(paths.njf_training, key))
+                                resume=(paths.njf_training, _inputs_key(inputs)))
     njf_checkpoint.save_checkpoint(model, model.config, paths.njf)
     version = njf_checkpoint_version(paths.njf)
     history = dict(loss_first=hist["loss"][0], loss_last=hist["loss"][-1], steps=hist["steps"],

@@ -8,7 +8,8 @@ thing a scheduler changes here (builtin `map`, a thread pool's `map`, ...).
 3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)         register_and_score (per scan)
    (and, where ground truth exists, the eval split)          scan_steps.evaluate_scan (per scan)
 4. th = median(D) + 3 MAD, or min(D) + std(D) (capped);      round_threshold, decide (per scan)
-   accept D < th
+   (the median and MAD with the scores earlier rounds        round_steps.accepted_scores
+   accepted); accept D < th
    -> scores, candidates, registrations, rounds tables       round_steps.commit_round, report.write_round_report
 """
 
@@ -25,7 +26,7 @@ from bliss_core.models import ModelCache
 from bliss_core.report import write_round_report
 from bliss_core.round_clock import RoundClock
 from bliss_core.round_store import RoundPaths
-from bliss_core.round_steps import commit_round, rebuild_pca, retrain_deformer, start_round
+from bliss_core.round_steps import accepted_scores, commit_round, rebuild_pca, retrain_deformer, start_round
 from bliss_core.scan_steps import evaluate_scan, prepare_pair, register_scan, score_scan
 from bliss_core.selection import accept, threshold
 from bliss_core.template_build import resolve_template_file
@@ -74,7 +75,7 @@ def run_round(workspace, number: int, config=None, map_fn: Callable = map, *, te
     clock.record(timings)
 
     scores.sort(key=lambda s: s["scan_id"])  # 4. threshold, accept, commit
-    th = round_threshold(scores, cfg.threshold_ceiling_mm, cfg.acceptance, log=log)
+    th = round_threshold(scores, cfg.threshold_ceiling_mm, cfg.acceptance, accepted_scores(ws, number), log=log)
     decisions = [decide(s, th["threshold_mm"]) for s in scores]
     timings = clock.record(timings)  # this attempt's and the earlier ones' (a resumed round did work before)
     row = commit_round(ws, number, plan, decisions, th, timings, log=log)
@@ -87,8 +88,10 @@ def register_and_score(ws, number: int, scan_id: str, *, models: ModelCache | No
     return score_scan(ws, number, register_scan(ws, number, scan_id, models=models, log=log), log=log)
 
 
-def round_threshold(scores: Iterable[dict], ceiling_mm: float, rule: str, *, log=None) -> dict:
-    """The round's threshold (`selection.threshold` under `rule`) over the scores' chamfer_mm, as a dict; logs
+def round_threshold(scores: Iterable[dict], ceiling_mm: float, rule: str, reference: Iterable[float] = (), *,
+                    log=None) -> dict:
+    """The round's threshold (`selection.threshold` under `rule`) over the scores' chamfer_mm, with the
+    `reference` scores of earlier rounds' accepted registrations (`round_steps.accepted_scores`), as a dict; logs
     it, and the scans that could not be registered (they stay pending)."""
     scores = list(scores)
     log = log or _LOG
@@ -99,7 +102,7 @@ def round_threshold(scores: Iterable[dict], ceiling_mm: float, rule: str, *, log
     if fit_failed:
         log.warning(f"the fit of {len(fit_failed)} scan(s) failed (not one standing person in A-pose?): never "
                     f"accepted, they stay pending: {fit_failed[:10]}")
-    th = threshold([s.get("chamfer_mm", math.nan) for s in scores], ceiling_mm, rule)
+    th = threshold([s.get("chamfer_mm", math.nan) for s in scores], ceiling_mm, rule, reference)
     if th.n_scores == 0:
         log.warning("no scan could be scored this round: nothing will be accepted")
     else:

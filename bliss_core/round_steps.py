@@ -315,6 +315,8 @@ def _train_njf(ws, number: int, cfg: BlissConfig, paths: RoundPaths, pca_version
 
     warm = _warm_start_source(ws, number) if cfg.njf_warm_start else None
     njf_settings = {k: v for k, v in cfg.to_dict()["njf"].items() if k not in ("threads", "device")}
+    if njf_settings["patience"] is None:
+        del njf_settings["patience"]  # every epoch: as rounds trained before the setting keyed their f
     inputs = dict(pca=pca_version, njf=njf_settings, pairs=[[p["scan_id"], p["key"]] for p in used],
                   warm_start=warm[1] if warm else None)
     old = read_json(paths.njf_info)
@@ -407,6 +409,13 @@ def score_spearman(evals, score: str, error: str = "v2v_centred_cm") -> float | 
     if len(both) < 3 or both[score].nunique() < 2 or both[error].nunique() < 2:
         return None
     return float(both[score].corr(both[error], method="spearman"))
+
+
+def accepted_scores(ws, number: int) -> list[float]:
+    """The scores (mm) at which the rounds before `number` accepted their registrations: the collection an
+    "outliers" threshold judges round `number`'s scores against (`selection.threshold`'s reference)."""
+    scores = tables.read_table(ws.table_path("scores"), "scores")
+    return scores.loc[(scores["round"] < number) & scores["accepted"].astype(bool), "chamfer_mm"].tolist()
 
 
 def commit_round(ws, number: int, plan: dict, decisions: Sequence[dict], threshold_info: dict, timings: dict,

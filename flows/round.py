@@ -7,7 +7,8 @@ there), each per-scan step mapped as a task over the scans.
 3. for S_U pending: g, X' = f(X0, S_U), pose, D(S_U)     register_scan -> score_scan (per scan)
    (and, where ground truth exists, the eval split)      evaluate_scan (per scan)
 4. th = median(D) + 3 MAD, or min(D) + std(D) (capped);  compute_threshold, prune_scan (per scan)
-   accept D < th
+   (the median and MAD with the scores earlier rounds
+   accepted); accept D < th
    -> scores, candidates, registrations, rounds tables   commit_round
 
 Per-scan tasks run on the flow's task runner (a bounded thread pool by default). Every result is keyed by
@@ -103,7 +104,7 @@ def round_flow(workspace: str, number: int, config: dict | None = None, template
                           f"(rerun to retry them; finished scans are kept): {crashed[:3]}")
 
     scores.sort(key=lambda s: s["scan_id"])  # 4. threshold, prune, commit
-    th = compute_threshold(scores, cfg.threshold_ceiling_mm, cfg.acceptance)
+    th = compute_threshold(workspace, number, scores, cfg.threshold_ceiling_mm, cfg.acceptance)
     decisions = _results(prune_scan.map(scores, unmapped(th["threshold_mm"])))
     timings = clock.record(timings)  # this attempt's and the earlier ones' (a resumed round did work before)
     if clock.n_attempts > 1:

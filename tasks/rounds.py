@@ -41,9 +41,12 @@ def retrain_deformer(workspace: str, number: int, pairs: list[dict]) -> dict:
 
 
 @task(name="compute_threshold", task_run_name="compute-threshold", **NO_CACHE_OPTIONS)
-def compute_threshold(scores: list[dict], ceiling_mm: float, rule: str) -> dict:
-    """The acceptance threshold of `rule` over the round's scores, capped at `ceiling_mm` (`round.round_threshold`)."""
-    return core_round.round_threshold(scores, ceiling_mm, rule, log=logger())
+def compute_threshold(workspace: str, number: int, scores: list[dict], ceiling_mm: float, rule: str) -> dict:
+    """The acceptance threshold of `rule` over round `number`'s scores, capped at `ceiling_mm`, judged with the
+    scores earlier rounds accepted (`round.round_threshold`, `round_steps.accepted_scores`)."""
+    ws = open_workspace(workspace)
+    return core_round.round_threshold(scores, ceiling_mm, rule, round_steps.accepted_scores(ws, number),
+                                      log=logger())
 
 
 @task(name="commit_round", task_run_name="commit-round-{number}", **IO_RETRIES, **NO_CACHE_OPTIONS)

@@ -33,6 +33,24 @@ class TestThreshold:
         assert sum(accept(x, paper.threshold_mm) for x in d) < 0.1 * len(d)
         assert th.describe().startswith(f"median score {median:.2f} mm + 3 x ")
 
+    def test_the_outlier_rule_judges_what_is_left_against_the_accepted(self):
+        """After round 1 accepted 400 scores spread like a round's, the five outliers left are outliers still:
+        alone they would set a threshold above themselves and all be accepted. The paper's rule ignores the
+        reference (min + std of the round)."""
+        accepted = 7.5 + 0.5 * np.random.default_rng(0).standard_normal(400)
+        left = [11.8, 12.0, 12.3, 13.1, 14.3]
+        alone = threshold(left, ceiling_mm=20, rule="outliers")
+        assert all(accept(x, alone.threshold_mm) for x in left[:4]) and alone.n_reference == 0
+        th = threshold(left, ceiling_mm=20, rule="outliers", reference=accepted)
+        both = np.concatenate([left, accepted])
+        assert th.median_mm == pytest.approx(np.median(both)) and th.n_reference == 400 and th.n_scores == 5
+        assert th.threshold_mm < 9.5 and not any(accept(x, th.threshold_mm) for x in left)
+        assert accept(8.0, th.threshold_mm)  # a scan like the accepted ones, ingested later, still gets in
+        assert "with the 400 accepted in earlier rounds" in th.describe()
+        paper = threshold(left, ceiling_mm=20, rule="paper", reference=accepted)
+        assert paper.threshold_mm == pytest.approx(threshold(left, 20, "paper").threshold_mm)
+        assert paper.n_reference == 0
+
     @pytest.mark.parametrize("rule", ["outliers", "paper"])
     def test_capped_by_the_ceiling(self, rule):
         th = threshold([30.0, 60.0, 61.0], ceiling_mm=20.0, rule=rule)

@@ -34,7 +34,7 @@ def pca_round(tiny_workspace, tmp_path_factory, template_file):
     model = retrain_deformer.fn(str(ws), 1, [])
     regs = [register_scan.fn(str(ws), 1, s) for s in plan["pending"]]
     scores = [score_scan.fn(str(ws), 1, r) for r in regs]
-    th = compute_threshold.fn(scores, 20.0, "paper")
+    th = compute_threshold.fn(str(ws), 1, scores, 20.0, "paper")
     decisions = [prune_scan.fn(s, th["threshold_mm"]) for s in scores]
     row = commit_round.fn(str(ws), 1, plan, decisions, th, {"total": 1.0})
     return dict(ws=ws, plan=plan, pca=pca, model=model, regs=regs, scores=scores, th=th, decisions=decisions,
@@ -150,6 +150,19 @@ def test_threshold_and_prune(pca_round):
     assert [x["accepted"] for x in decisions] == [v < th["threshold_mm"] for v in d]
 
 
+def test_a_later_rounds_outlier_threshold_counts_the_scores_accepted_before(pca_round):
+    """Round 2's "outliers" threshold takes its median and MAD over its own scores and the scores at which
+    round 1 accepted its registrations (read back from the committed scores table)."""
+    ws, decisions = pca_round["ws"], pca_round["decisions"]
+    accepted = [d["chamfer_mm"] for d in decisions if d["accepted"]]
+    assert accepted  # min + std of two different scores accepts the better one
+    left = [dict(scan_id="later", status="ok", chamfer_mm=3.0 * max(accepted))]
+    th = compute_threshold.fn(str(ws), 2, left, 20.0, "outliers")
+    assert th["n_reference"] == len(accepted) and th["n_scores"] == 1
+    assert th["median_mm"] == pytest.approx(np.median(accepted + [left[0]["chamfer_mm"]]))
+    assert compute_threshold.fn(str(ws), 1, left, 20.0, "outliers")["n_reference"] == 0  # round 1's own do not
+
+
 def test_commit_adds_accepted_candidates_and_never_touches_manual_rows(pca_round):
     ws, before = pca_round["ws"], pca_round["manual_before"]
     regs = _table(ws, "registrations")
@@ -209,6 +222,24 @@ def test_register_file_writes_meshes_in_template_order_and_reports_bad_files(pca
     row_bad = register_file.fn(str(ws), 1, str(bad), str(tmp_path), "broken")
     assert row_bad["status"] == "failed" and row_bad["reason"] == "unreadable"
     tables.to_arrow(REGISTER_OUTPUT, [row, row_bad])  # both rows fit the output schema
+
+
+def test_an_f_trained_before_the_patience_setting_is_reused(tiny_workspace, tmp_path, template_file):
+    """A round trained for every epoch by a version before `NJFConfig.patience` recorded no patience in its
+    f's inputs; resumed now with patience None (its recorded settings), it keeps that f: retraining it would
+    change the model's version and redo every registration of the round."""
+    import json
+
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    cfg = BlissConfig.from_dict(dict(k=8, njf=dict(SMALL_NJF, patience=None))).to_dict()
+    plan = start_round.fn(str(ws), 1, cfg, template_file)
+    rebuild_pca.fn(str(ws), 1, plan["r_pca"])
+    pairs = [prepare_pair.fn(str(ws), 1, s) for s in plan["r_deform"][:2]]
+    model = retrain_deformer.fn(str(ws), 1, pairs)
+    info_path = ws / "rounds" / "001" / "njf.json"
+    assert "patience" not in json.loads(info_path.read_text())["inputs"]["njf"]  # keyed as those versions did
+    again = retrain_deformer.fn(str(ws), 1, pairs)
+    assert again["reused"] and again["model_version"] == model["model_version"]
 
 
 def test_prepare_pair_and_retrain_deformer(tiny_workspace, tmp_path, template_file):

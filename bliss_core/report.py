@@ -18,7 +18,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from bliss_core.selection import describe_threshold
+from bliss_core.selection import accept, describe_threshold
 
 __all__ = ["machine_info", "markdown_table", "render_error_maps", "render_histogram_png", "render_histograms",
            "render_lines", "render_scans_png", "render_shape_modes", "write_round_report", "write_mesh_ply"]
@@ -272,6 +272,25 @@ def _fmt_rho(v) -> str:
     return "n/a" if _missing(v) else f"{v:+.2f}"
 
 
+LISTED_PENDING = 10
+"""A round's report names at most this many of the scans it left pending, the worst scores first."""
+
+
+def _left_pending(scores: Sequence[Mapping], th: Mapping) -> str:
+    """"; left pending: scan-a (10.83 mm), ..." for the scans a round did not accept (`round.decide`'s rule),
+    worst first, or ""."""
+    score = lambda s: float(s.get("chamfer_mm", math.nan))  # noqa: E731
+    left = [s for s in scores if not (s.get("status", "ok") == "ok" and accept(score(s), float(th["threshold_mm"])))]
+    if not left:
+        return ""
+    left.sort(key=lambda s: score(s) if math.isfinite(score(s)) else math.inf, reverse=True)  # unscored first
+    named = ", ".join(f"{s['scan_id']} ({_fmt(score(s), 'mm')}"
+                      + (f", {s['status']}" if s.get("status", "ok") != "ok" else "") + ")"
+                      for s in left[:LISTED_PENDING])
+    more = f" and {len(left) - LISTED_PENDING} more (tables/scores.parquet)" if len(left) > LISTED_PENDING else ""
+    return f"; left pending for the next round: {named}{more}"
+
+
 def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Sequence[Mapping],
                        model: Mapping) -> tuple[str, list[tuple[str, bytes]]]:
     """reports/round-NNN.md and its histograms (PNG) for a committed round of workspace `ws`: its `rounds` row,
@@ -305,7 +324,7 @@ def write_round_report(ws, number: int, row: Mapping, th: Mapping, scores: Seque
         "",
         f"- shape space of {row.get('k')} components built from **{row['n_pca']}** registrations; deformation model "
         f"from {model.get('n_pairs', row['n_deform'])} pairs ({row['n_deform']} of R_DEFORM)",
-        f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted",
+        f"- **{row['n_accepted']}** of {row['n_pending']} pending scans accepted" + _left_pending(scores, th),
         f"- threshold: **{_fmt(th['threshold_mm'], 'mm')}** = "
         + (describe_threshold(th) if th.get("n_scores") else "none (no scan was scored)") + cap,
         f"- held-out v2v (the paper's, centred): PCA only {length('v2v_centred_pca_cm')}, {registered} "

@@ -55,7 +55,8 @@ def bootstrap(workspace: str, rounds: int | None = None, config: dict | None = N
             rows.append(row)
             if row["n_accepted"] == 0:
                 stopped = (f"round {number} accepted no scan: the shape space did not grow, so another round "
-                           "would repeat it")
+                           f"would repeat it; {row['n_pending']} scan(s) stay pending, named in "
+                           f"{ws.reports_dir / f'round-{number:03d}.md'}")
                 break
     history = tables.read_table(ws.table_path("rounds"), tables.ROUNDS).sort_values("round")
     create_table_artifact(table=[plain(r) for r in history.to_dict("records")], key=artifact_key(ws, "rounds"),

@@ -68,6 +68,10 @@ def test_bootstrap_grows_the_shape_space_and_fills_every_table(bootstrapped, tin
         assert info["status"] == "complete" and info["config"]["k"] == 8 and info["config"]["njf"]["epochs"] == 5
         assert paths.pca.is_file() and paths.njf.is_file() and paths.model.is_file()
         assert (ws / "reports" / f"round-{n:03d}.md").is_file() and (ws / "reports" / f"round-{n:03d}-v2v.png").is_file()
+    report = (ws / "reports" / "round-001.md").read_text()  # it names the scans round 1 left pending, worst first
+    left = scores[(scores["round"] == 1) & ~scores.accepted].sort_values("chamfer_mm", ascending=False)
+    assert len(left) and "left pending for the next round: " + ", ".join(
+        f"{r.scan_id} ({r.chamfer_mm:.2f} mm)" for r in left.itertuples()) in report
 
 
 def test_each_round_publishes_its_artifacts(bootstrapped):  # noqa: ARG001 - needs the rounds to have run

@@ -277,8 +277,8 @@ LISTED_PENDING = 10
 
 
 def _left_pending(scores: Sequence[Mapping], th: Mapping) -> str:
-    """"; left pending: scan-a (10.83 mm), ..." for the scans a round did not accept (`round.decide`'s rule),
-    worst first, or ""."""
+    """"; left pending for the next round: scan-a (10.83 mm), ..." for the scans a round did not accept
+    (`round.decide`'s rule), the unscored then the worst scores first, or ""."""
     score = lambda s: float(s.get("chamfer_mm", math.nan))  # noqa: E731
     left = [s for s in scores if not (s.get("status", "ok") == "ok" and accept(score(s), float(th["threshold_mm"])))]
     if not left:

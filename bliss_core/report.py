@@ -18,7 +18,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from bliss_core.selection import accept, describe_threshold
+from bliss_core.selection import describe_threshold, score_accepted
 
 __all__ = ["machine_info", "markdown_table", "render_error_maps", "render_histogram_png", "render_histograms",
            "render_lines", "render_scans_png", "render_shape_modes", "write_round_report", "write_mesh_ply"]
@@ -278,9 +278,9 @@ LISTED_PENDING = 10
 
 def _left_pending(scores: Sequence[Mapping], th: Mapping) -> str:
     """"; left pending for the next round: scan-a (10.83 mm), ..." for the scans a round did not accept
-    (`round.decide`'s rule), the unscored then the worst scores first, or ""."""
+    (`selection.score_accepted`), the unscored then the worst scores first, or ""."""
     score = lambda s: float(s.get("chamfer_mm", math.nan))  # noqa: E731
-    left = [s for s in scores if not (s.get("status", "ok") == "ok" and accept(score(s), float(th["threshold_mm"])))]
+    left = [s for s in scores if not score_accepted(s, th["threshold_mm"])]
     if not left:
         return ""
     left.sort(key=lambda s: score(s) if math.isfinite(score(s)) else math.inf, reverse=True)  # unscored first

@@ -28,7 +28,7 @@ from bliss_core.round_clock import RoundClock
 from bliss_core.round_store import RoundPaths
 from bliss_core.round_steps import accepted_scores, commit_round, rebuild_pca, retrain_deformer, start_round
 from bliss_core.scan_steps import evaluate_scan, prepare_pair, register_scan, score_scan
-from bliss_core.selection import accept, threshold
+from bliss_core.selection import score_accepted, threshold
 from bliss_core.template_build import resolve_template_file
 from bliss_core.threads import set_compute_threads
 from bliss_core.workspace import Workspace, workspace_template
@@ -115,5 +115,4 @@ def decide(score: dict, threshold_mm: float) -> dict:
     """A scan's decision: accepted into R_PCA when it was registered (status ok: not a failed fit) and its
     score is below the round's threshold."""
     return dict(scan_id=score["scan_id"], chamfer_mm=score.get("chamfer_mm", math.nan),
-                accepted=score.get("status", "ok") == "ok"
-                and accept(float(score.get("chamfer_mm", math.nan)), float(threshold_mm)))
+                accepted=score_accepted(score, threshold_mm))

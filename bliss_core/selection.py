@@ -25,7 +25,7 @@ from bliss_core.checks import is_number
 from bliss_core.errors import ConfigError
 
 __all__ = ["ACCEPTANCE_RULES", "OUTLIER_MADS", "Threshold", "accept", "describe_threshold", "fit_status",
-           "pair_usable", "threshold", "usable_pairs"]
+           "pair_usable", "score_accepted", "threshold", "usable_pairs"]
 
 ACCEPTANCE_RULES = ("outliers", "paper")
 OUTLIER_MADS = 3.0
@@ -115,3 +115,9 @@ def threshold(scores: Iterable[float], ceiling_mm: float, rule: str, reference: 
 def accept(chamfer_mm: float, threshold_mm: float) -> bool:
     """A candidate enters R_PCA when its score is finite and strictly below the threshold."""
     return bool(math.isfinite(chamfer_mm) and math.isfinite(threshold_mm) and chamfer_mm < threshold_mm)
+
+
+def score_accepted(score: Mapping, threshold_mm: float) -> bool:
+    """Whether a round's score record (status, chamfer_mm) enters R_PCA: the scan was registered (status ok, not
+    a failed fit) and its score is below the threshold (`accept`)."""
+    return score.get("status", "ok") == "ok" and accept(float(score.get("chamfer_mm", math.nan)), float(threshold_mm))

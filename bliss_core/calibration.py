@@ -22,7 +22,15 @@ rebuilt without it for R_PCA), by f with the pair's leave-one-out pose correctio
 seen the pair), and by a final fit in that space widened by the other R_DEFORM registrations. (f's network has
 seen the pair; at round-1 conditions it keeps its starting weights.)
 
-Dimension letters: N registrations, V vertices, K components, D features.
+Pairs made from the round's own registrations (`made_scan`): a manual pair teaches the calibration one body, and
+there are few. A registration that an earlier round accepted is a body too, though not the scan's own. Posed in a
+manual pair's pose, with that pair's scan moved onto it (`transferred_scan`: its holes, density, noise and outliers
+kept, so no scanner model is needed), it is a scan whose body is known exactly. The round's model registers it as
+it registers any new scan, and the pair (registration, body) errs as the per-scan path errs on a body it has not
+seen. At paper scale, round-1 conditions, 60 eval scans: the calibration from the 200 manual pairs gives 1.076 cm
+centred; with 400 made pairs as well, 1.004 (docs/BENCHMARKS.md, "Pairs made from the round's registrations").
+
+Dimension letters: N registrations, V vertices, K components, D features, P scan points.
 """
 
 from __future__ import annotations
@@ -39,11 +47,11 @@ from bliss_core.errors import BlissError, ConfigError
 from bliss_core.fit import FitModel
 from bliss_core.njf_inputs import correction_features
 from bliss_core.pose_correction import PoseCorrection, fit_pose_correction
-from bliss_core.register import refine
+from bliss_core.register import pose_registration, refine
 from bliss_core.shape_space import ShapeSpace, Widening, fit_shape_space, project, widen_shape_space
 
 __all__ = ["Calibration", "CalibrationError", "CalibrationPair", "cross_fitted_registrations", "fit_calibration",
-           "load_calibration", "save_calibration"]
+           "load_calibration", "made_scan", "save_calibration", "transferred_scan"]
 
 FORMAT_NAME = "bliss-calibration"
 _SPACE = ("mean", "components", "stddev", "explained_variance_ratio")
@@ -156,6 +164,49 @@ def cross_fitted_registrations(model, pairs: list[CalibrationPair], known=None, 
         if on_registration is not None:
             on_registration(pair.scan_id, refined.verts)
     return np.array(out).reshape(len(pairs), *fit_model.mean.shape)
+
+
+def transferred_scan(points, donor_posed, body_posed, faces) -> np.ndarray:
+    """(P, 3): the scan `points` (P, 3) of the mesh `donor_posed` (V, 3) moved onto `body_posed` (V, 3), the same
+    topology `faces` (F, 3). Each point is written as its closest point on the donor's surface (triangle,
+    barycentric coordinates) plus its offset, the offset's part along the triangle's normal turned with the normal
+    and the rest kept as it was (an outlier stays an outlier), then placed on the body's triangle. Metres."""
+    import open3d as o3d  # lazy: heavy import (as in `metrics`)
+
+    points = np.asarray(points, np.float64)
+    donor_posed, body_posed = np.asarray(donor_posed, np.float64), np.asarray(body_posed, np.float64)
+    faces = np.asarray(faces, np.int64)
+    centre = donor_posed.mean(axis=0)  # centring keeps float32 rounding at ~1e-7 m
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(donor_posed - centre, np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)))
+    hit = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points - centre, np.float32)))
+    tri = hit["primitive_ids"].numpy().astype(np.int64)
+    uv = hit["primitive_uvs"].numpy().astype(np.float64)
+    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+    on_donor = np.einsum("pk,pki->pi", bary, donor_posed[faces[tri]])  # in float64, from the barycentrics
+    offset = points - on_donor
+
+    def normals(verts):
+        n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+
+    n_donor, n_body = normals(donor_posed)[tri], normals(body_posed)[tri]
+    along = np.einsum("pi,pi->p", offset, n_donor)
+    on_body = np.einsum("pk,pki->pi", bary, body_posed[faces[tri]])
+    return on_body + along[:, None] * n_body + (offset - along[:, None] * n_donor)
+
+
+def made_scan(template, body, donor_verts, donor_pose, donor_scan) -> np.ndarray:
+    """(P, 3) pipeline frame: a scan of the canonical `body` (V, 3) in a manual registration's pose, made from
+    that registration's scan by `transferred_scan` (`donor_verts` canonical (V, 3) and `donor_pose` (J*3 + 3) in
+    the frame of the scan's file, as manual registrations are; `donor_scan` the `scan_io.Scan`), the body
+    standing on the donor's floor. The pair (its registration, `body`) is a calibration pair (module doc)."""
+    donor_posed = donor_scan.into_pipeline(pose_registration(template, np.asarray(donor_verts, np.float64),
+                                                             donor_pose))
+    body_posed = donor_scan.into_pipeline(pose_registration(template, np.asarray(body, np.float64), donor_pose))
+    body_posed[:, 2] += donor_posed[:, 2].min() - body_posed[:, 2].min()
+    return transferred_scan(donor_scan.points, donor_posed, body_posed, template.faces)
 
 
 def save_calibration(calibration: Calibration, path) -> Path:

@@ -197,6 +197,7 @@ class BlissConfig:
         no final fit; without `final_fit.passes`, one pass; without `final_fit.first_pose_iterations`, a first pose
         step like the others; without `final_fit.residual_components`, the space alone in its pose steps; without
         `final_fit.calibration_components`, no calibration of the registrations; without
+        `final_fit.calibration_made_pairs`, a calibration from the manual pairs alone; without
         `fit.max_shape_step`, no cap on g's shape steps; without `fit.coarse_vertices`, g's coarse stage at every
         vertex; without `fit.retry_chamfer_mm`, no second fit of a bad one; without `fit.bone_length_sd`, the
         space alone; without `fit.fine_shape_prior_scale`, the betas let go in the fine stage like the pose;
@@ -212,6 +213,7 @@ class BlissConfig:
             data["final_fit"].setdefault("first_pose_iterations", None)  # and a first pose step like the others
             data["final_fit"].setdefault("residual_components", 0)  # and the space alone in its pose steps
             data["final_fit"].setdefault("calibration_components", 0)  # and no calibration after it
+            data["final_fit"].setdefault("calibration_made_pairs", 0)  # and one from the manual pairs alone
         if isinstance(data.get("fit"), Mapping):
             data["fit"] = dict(data["fit"])
             data["fit"].setdefault("max_shape_step", None)  # nor had g a cap on its shape steps
@@ -278,6 +280,9 @@ class BlissConfig:
                 del data["final_fit"]["residual_components"]
             if not self.calibration_components:  # likewise
                 del data["final_fit"]["calibration_components"]
+            # the pairs made from earlier rounds' registrations change the calibration, whose version keys the
+            # round's model; the setting itself leaves round 1 and every other step as they were
+            del data["final_fit"]["calibration_made_pairs"]
         if data["k_max"] is None:
             del data["k_max"]  # k fixed: as versions before a growing space hashed it
         if data["bliss_weight"] == 1:

@@ -222,9 +222,10 @@ MIN_CALIBRATION_PAIRS = 3
 def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_version_: str, *, log=None) -> str | None:
     """The calibration of round `number`'s registrations (`calibration` module doc), learned from cross-fitted
     registrations of the usable `pairs` (f's training pairs; `model_version_`: the round's model without a
-    calibration) in the principal directions of their manual registrations; saved as rounds/<n>/calibration.npz
-    (reused when its inputs are unchanged). Returns its version, or None when the ridge kept nothing (too few
-    pairs to learn from: the round's registrations are not calibrated)."""
+    calibration) and from the pairs made from earlier rounds' registrations (`made_pair_bodies`), in the
+    principal directions of their bodies; saved as rounds/<n>/calibration.npz (reused when its inputs are
+    unchanged). Returns its version, or None when the ridge kept nothing (too few pairs to learn from: the
+    round's registrations are not calibrated)."""
     from bliss_core.calibration import (CalibrationPair, cross_fitted_registrations, fit_calibration,
                                         load_calibration, save_calibration)
     from bliss_core.models import ModelCache, load_round_model
@@ -236,8 +237,11 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
     t0 = time.perf_counter()
     cfg = round_config(ws, number)
     paths = RoundPaths.of(ws, number)
+    made = made_pair_bodies(ws, number, cfg.final_fit.calibration_made_pairs)
     inputs = dict(model=model_version_, pairs=sorted([p["scan_id"], p["key"]] for p in pairs),
                   components=cfg.calibration_components)
+    if made:  # rounds without made pairs keep the inputs (and so the calibration) they had
+        inputs["made"] = [[m["scan_id"], m["donor"]] for m in made]
     old = read_json(paths.calibration_info)
     if old and old.get("inputs") == inputs and old["version"] is None:
         return None  # learned from these pairs before, and none kept
@@ -258,8 +262,9 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
         points = np.asarray(subsample_points(load_scan(ws, p["scan_id"]).points), np.float64)
         calibration_pairs.append(CalibrationPair(p["scan_id"], a["x0"], a["pose"], a["target"],
                                                  float(p["fit_chamfer_mm"]), points, space))
-    # each cross-fitted registration is kept as it is done, keyed by all the inputs: a crash resumes here
-    key = _inputs_key(inputs)
+    # each cross-fitted registration is kept as it is done, keyed by all the inputs but the made pairs: a crash
+    # resumes here
+    key = _inputs_key({name: value for name, value in inputs.items() if name != "made"})
     known = {}
     for p in calibration_pairs:
         found = load_candidate(paths.cross_fitted(p.scan_id), dict(scan_id=p.scan_id, inputs=key))
@@ -268,24 +273,91 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
     registrations = cross_fitted_registrations(
         model, calibration_pairs, known,
         lambda scan_id, verts: save_npz(paths.cross_fitted(scan_id), dict(scan_id=scan_id, inputs=key), verts=verts))
-    calibration = fit_calibration(registrations, np.array([p.target for p in calibration_pairs], np.float64),
-                                  cfg.calibration_components)
+    bodies = [p.target for p in calibration_pairs]
+    if made:
+        made_registrations = _register_made_pairs(ws, number, template, cfg, made, model_version_, log or _LOG)
+        registrations = np.concatenate([registrations, made_registrations])
+        bodies += [m["body"] for m in made]
+    calibration = fit_calibration(registrations, np.array(bodies, np.float64), cfg.calibration_components)
     version = calibration.version if calibration.active else None
     if version:
         save_calibration(calibration, paths.calibration)
     c = calibration.correction
     write_json(paths.calibration_info, dict(version=version, inputs=inputs, path=str(paths.calibration),
-                                            n_registrations=len(calibration_pairs), k=calibration.space.n_components,
+                                            n_registrations=len(calibration_pairs), n_made=len(made),
+                                            k=calibration.space.n_components,
                                             ridge_weight=c.ridge_weight, loo_rmse_cm=100 * c.loo_rmse_m,
                                             zero_rmse_cm=100 * c.zero_rmse_m))
     (log or _LOG).info(
         f"round {number}: calibration of the registrations from {len(calibration_pairs)} cross-fitted "
         f"registrations" + (f" ({len(known)} of them kept from before)" if known else "")
-        + f", in {calibration.space.n_components} directions of their manual ones: "
+        + (f" and {len(made)} made from earlier rounds' registrations" if made else "")
+        + f", in {calibration.space.n_components} directions of their bodies: "
         + (f"RMS error {100 * c.zero_rmse_m:.2f} -> {100 * c.loo_rmse_m:.2f} cm (leave-one-out), version {version}"
            if version else "none kept (it did not beat no calibration under leave-one-out)")
         + f" ({time.perf_counter() - t0:.0f} s)")
     return version
+
+
+def made_pair_bodies(ws, number: int, limit: int) -> list[dict]:
+    """The bodies of round `number`'s made calibration pairs (`calibration` module doc): registrations that
+    earlier rounds accepted (source bliss), at most `limit`, each with the manual registration whose pose and scan
+    it is given (`donor`, with that registration's canonical vertices and pose). The choice and the donors are
+    fixed by the scan ids (a hash), not by the table's order. [] in round 1, with `limit` 0, or without a manual
+    registration that has a pose."""
+    if limit <= 0 or number <= 1:
+        return []
+    regs = tables.read_table(ws.table_path("registrations"), "registrations")
+    scans = tables.read_table(ws.table_path("scans"), "scans")
+    ok = set(scans.scan_id[scans.status == "ok"])
+    rank = lambda text: hashlib.sha256(text.encode()).hexdigest()  # noqa: E731
+    donors = regs[(regs.source == "manual") & regs.scan_id.isin(ok)
+                  & regs.pose.map(lambda pose: pose is not None and len(pose) > 0)]
+    donors = donors.sort_values("scan_id")
+    bodies = regs[(regs.source == "bliss") & (regs["round"] < number)]
+    if donors.empty or bodies.empty:
+        return []
+    chosen = sorted(bodies.itertuples(index=False), key=lambda r: rank(r.scan_id))[:limit]
+    out = []
+    for r in chosen:
+        d = donors.iloc[int(rank(f"{r.scan_id}:donor")[:12], 16) % len(donors)]
+        out.append(dict(scan_id=r.scan_id, body=tables.list_to_verts(r.verts), donor=d.scan_id,
+                        donor_verts=tables.list_to_verts(d.verts), donor_pose=np.asarray(d.pose, np.float64)))
+    return out
+
+
+MADE_PAIRS_LOGGED = 50
+"""The made pairs' progress is logged every this many registrations."""
+
+
+def _register_made_pairs(ws, number: int, template, cfg, made: list[dict], model_version_: str, log) -> np.ndarray:
+    """(M, V, 3): each made pair's scan (`calibration.made_scan`) registered by round `number`'s model without
+    its calibration (version `model_version_`), as a new scan is. Each is kept as it is done
+    (rounds/<n>/calibration_made/, under that version and its donor): a crash resumes here."""
+    from bliss_core.calibration import made_scan
+    from bliss_core.models import load_round_model
+    from bliss_core.register import register_points
+    from bliss_core.workspace import load_scan
+
+    paths = RoundPaths.of(ws, number)
+    model = load_round_model(template, paths.pca, paths.njf, cfg,
+                             paths.final_space if cfg.residual_components else None)
+    out, fitted, t0 = [], 0, time.perf_counter()
+    for m in made:
+        expect = dict(scan_id=m["scan_id"], donor=m["donor"], model=model_version_)
+        found = load_candidate(paths.made_pair(m["scan_id"]), expect)
+        if found:
+            out.append(found[1]["verts"])
+            continue
+        points = made_scan(template, m["body"], m["donor_verts"], m["donor_pose"], load_scan(ws, m["donor"]))
+        verts = register_points(model, points).verts
+        save_npz(paths.made_pair(m["scan_id"]), expect, verts=verts)
+        out.append(verts)
+        fitted += 1
+        if fitted % MADE_PAIRS_LOGGED == 0:
+            log.info(f"round {number}: calibration pairs made from earlier rounds' registrations: {len(out)} of "
+                     f"{len(made)} ({time.perf_counter() - t0:.0f} s)")
+    return np.array(out, np.float64).reshape(len(made), -1, 3)
 
 
 def _inputs_key(inputs: dict) -> str:

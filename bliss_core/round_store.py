@@ -100,6 +100,11 @@ class RoundPaths:
         calibration resumes after a crash)."""
         return self.dir / "calibration_pairs" / f"{scan_id}.npz"
 
+    def made_pair(self, scan_id: str) -> Path:
+        """The registration of a calibration pair made from an earlier round's registration of `scan_id`
+        (kept, as `cross_fitted`, so that learning the calibration resumes after a crash)."""
+        return self.dir / "calibration_made" / f"{scan_id}.npz"
+
 
 def utc_now() -> str:
     """The current UTC time, ISO 8601 to the second (the time stamps of round.json and of reports)."""

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from bliss_core.calibration import CalibrationError, fit_calibration, load_calibration, save_calibration
+from bliss_core.calibration import (CalibrationError, fit_calibration, load_calibration, save_calibration,
+                                    transferred_scan)
 from bliss_core.shape_space import fit_shape_space, project, reconstruct
 from tests.core.test_shape_space import body_registrations
 
@@ -65,3 +66,25 @@ def test_a_saved_calibration_reads_back_and_a_damaged_one_is_refused(tmp_path):
     path.write_bytes(b"not a calibration")
     with pytest.raises(CalibrationError, match="readable"):
         load_calibration(path)
+
+
+def test_a_scan_moved_onto_another_body_keeps_each_points_place_and_offset():
+    """`transferred_scan`: a scan of a sphere moved onto the sphere grown by 1.2 lands where the barycentric
+    coordinates of each point's closest point put it, at the same distance along the normal; onto the same
+    mesh it is the scan itself."""
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    verts, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    rng = np.random.default_rng(0)
+    on_surface, face = trimesh.sample.sample_surface(sphere, 2000, seed=1)
+    normal = np.asarray(sphere.face_normals)[face]
+    along = rng.normal(0.0, 0.003, len(face))  # scanner noise along the normal
+    points = on_surface + along[:, None] * normal
+    np.testing.assert_allclose(transferred_scan(points, verts, verts, faces), points, atol=2e-6)
+    moved = transferred_scan(points, verts, 1.2 * verts, faces)  # the sphere is centred on the origin
+    err = np.linalg.norm(moved - (1.2 * on_surface + along[:, None] * normal), axis=1)
+    # a point the noise put below an edge has its closest point on the next triangle: it lands a little apart
+    assert np.quantile(err, 0.98) < 2e-6 and err.max() < 3e-4
+    shifted = transferred_scan(points, verts, verts + [0.1, -0.2, 0.5], faces)
+    np.testing.assert_allclose(shifted, points + [0.1, -0.2, 0.5], atol=2e-6)

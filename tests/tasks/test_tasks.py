@@ -393,3 +393,63 @@ def test_a_failed_fit_is_never_accepted():
     good = prune_scan.fn(dict(scan_id="a", status="ok", chamfer_mm=3.0), 5.0)
     failed = prune_scan.fn(dict(scan_id="b", status="fit_failed", chamfer_mm=3.0), 5.0)
     assert good["accepted"] and not failed["accepted"]
+
+
+def test_round_2_calibrates_with_pairs_made_from_round_1s_registrations(tiny_workspace, tmp_path, template_file):
+    """Round 2's calibration learns from the cross-fitted manual pairs and from a pair made of each registration
+    round 1 accepted (posed as a manual pair, with its scan moved onto it); each made pair's registration is kept
+    as it is done and read back on resume. Round 1 has none to make."""
+    from bliss_core.round_steps import made_pair_bodies
+    from bliss_core.workspace import Workspace
+
+    ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
+    cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF, max_workers=1)).to_dict()
+
+    def learn(number, plan):
+        rebuild_pca.fn(str(ws), number, plan["r_pca"])
+        pairs = [prepare_pair.fn(str(ws), number, s) for s in plan["r_deform"][:2]]
+        pairs.append(prepare_pair.fn(str(ws), number, plan["pca_pairs"][0], leave_one_out=True))
+        return retrain_deformer.fn(str(ws), number, pairs), pairs
+
+    plan = start_round.fn(str(ws), 1, cfg, template_file)
+    assert made_pair_bodies(Workspace.open(ws), 1, 400) == []
+    learn(1, plan)
+    paths1 = RoundPaths.of(Workspace.open(ws), 1)
+    assert read_json(paths1.calibration_info)["n_made"] == 0
+    scores = [score_scan.fn(str(ws), 1, register_scan.fn(str(ws), 1, s)) for s in plan["pending"][:2]]
+    th = compute_threshold.fn(str(ws), 1, scores, 20.0, "paper")
+    decisions = [prune_scan.fn(s, th["threshold_mm"]) for s in scores]
+    commit_round.fn(str(ws), 1, plan, decisions, th, {"total": 1.0})
+    accepted = sorted(d["scan_id"] for d in decisions if d["accepted"])
+    assert accepted
+
+    plan2 = start_round.fn(str(ws), 2, cfg, template_file)
+    made = made_pair_bodies(Workspace.open(ws), 2, 400)
+    manual = set(_table(ws, "registrations").query("source == 'manual'").scan_id)
+    assert sorted(m["scan_id"] for m in made) == accepted and all(m["donor"] in manual for m in made)
+    assert [m["scan_id"] for m in made_pair_bodies(Workspace.open(ws), 2, 0)] == []
+    # a donor's own body in its own pose gives back its scan: the manual registration and the scan share a frame
+    from bliss_core.calibration import made_scan
+    from bliss_core.template import load_template
+    from bliss_core.workspace import load_scan
+
+    donor = load_scan(Workspace.open(ws), made[0]["donor"])
+    own = made_scan(load_template(template_file), made[0]["donor_verts"], made[0]["donor_verts"],
+                    made[0]["donor_pose"], donor)
+    np.testing.assert_allclose(own, donor.points, atol=1e-5)
+    model, pairs = learn(2, plan2)
+    paths = RoundPaths.of(Workspace.open(ws), 2)
+    info = read_json(paths.calibration_info)
+    assert info["n_registrations"] == 3 and info["n_made"] == len(accepted)
+    assert info["inputs"]["made"] == [[m["scan_id"], m["donor"]] for m in made]
+    kept = paths.made_pair(made[0]["scan_id"])
+    meta, arrays = load_candidate(kept)
+    assert meta["donor"] == made[0]["donor"] and arrays["verts"].shape == made[0]["body"].shape
+    assert np.isfinite(arrays["verts"]).all() and not np.array_equal(arrays["verts"], made[0]["body"])
+    # a crash before the calibration was written: the made pair's registration is read back, not fitted again
+    stamp = kept.stat().st_mtime_ns
+    paths.calibration_info.unlink()
+    paths.calibration.unlink(missing_ok=True)
+    again = retrain_deformer.fn(str(ws), 2, pairs)
+    assert again["model_version"] == model["model_version"] and read_json(paths.calibration_info) == info
+    assert kept.stat().st_mtime_ns == stamp

@@ -98,18 +98,18 @@ class FinalFitConfig:
     with `fit_betas`. 32: round-1 conditions, the registration's centred median 1.34 -> 1.26 cm on the small
     preset (20 directions, all there are), 1.17 -> 1.06 on the paper preset (docs/BENCHMARKS.md, "What the
     space misses of R_DEFORM"); 0: the space alone (rounds recorded before)."""
-    calibration_components: int = 1000
+    calibration_components: int = 200
     """Where the round trains a deformer: the registration is calibrated after the final fit (`calibration`: a
-    ridge from its coordinates in the principal directions of its training pairs' bodies, this many at most, to
-    its error, learned from cross-fitted registrations of f's training pairs and from pairs made from earlier
-    rounds' registrations, `calibration_made_pairs`). 1000: all there are at paper scale (199 in round 1, 599 with
-    400 made pairs; 200 and 199 directions gave the same figures in round 1); 0: none (rounds recorded before).
-    Measured in docs/BENCHMARKS.md, "The calibration of the registrations"."""
+    ridge from its coordinates in the principal directions of its training pairs' bodies to its error, learned
+    from cross-fitted registrations of f's training pairs and from pairs made of earlier rounds' registrations).
+    The directions: this many at most for the manual pairs, and one more for each made pair
+    (`calibration_made_pairs`; at most one per pair in all). 200: all there are at paper scale (199); 0: none
+    (rounds recorded before). Measured in docs/BENCHMARKS.md, "The calibration of the registrations"."""
     calibration_made_pairs: int = 400
     """Beside the manual pairs, the calibration also learns from pairs made from registrations that earlier rounds
     accepted, this many at most (`calibration.made_scan`: each posed in a manual pair's pose and scanned with that
     pair's scan; round 1 has none). 0: the manual pairs alone (rounds recorded before). 400: round-1 conditions
-    at paper scale, 1.076 -> 1.004 cm centred on 60 eval scans (docs/BENCHMARKS.md, "Pairs made from the round's
+    at paper scale, 1.076 -> 1.00 cm centred on 60 eval scans (docs/BENCHMARKS.md, "Pairs made from the round's
     registrations"); each costs a registration."""
     laplacian_weight: float = 300.0
     """w_lap: smoothness of the offsets (larger: offsets vary more slowly over the surface)."""

@@ -278,7 +278,10 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
         made_registrations = _register_made_pairs(ws, number, template, cfg, made, model_version_, log or _LOG)
         registrations = np.concatenate([registrations, made_registrations])
         bodies += [m["body"] for m in made]
-    calibration = fit_calibration(registrations, np.array(bodies, np.float64), cfg.calibration_components)
+    # each made body adds its own direction (400 made pairs at paper scale: 599 directions, 1.00 cm on the eval
+    # scans; 200 directions, 1.09, worse than the manual pairs alone: docs/BENCHMARKS.md)
+    calibration = fit_calibration(registrations, np.array(bodies, np.float64),
+                                  cfg.calibration_components + len(made))
     version = calibration.version if calibration.active else None
     if version:
         save_calibration(calibration, paths.calibration)

@@ -3,6 +3,7 @@
 `RoundPaths` names them: round.json (config, plan, status), pca.npz / pca.json (the shape space and its
 inputs), njf.safetensors / njf.json (the trained NJF, the one deformer that trains), model.json (the round's model
 version), pairs/<scan_id>.npz (training pairs of f), calibration_pairs/<scan_id>.npz (their cross-fitted
+registrations), calibration_made/<scan_id>.npz (registrations of the calibration's pairs made from earlier rounds'
 registrations), candidates/<scan_id>.npz (per-scan results). Every file is
 written atomically; a stored result is found again by its meta record (`load_candidate`).
 """

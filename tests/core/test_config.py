@@ -155,26 +155,21 @@ class TestBlissConfig:
         del own_space["final_fit"]["calibration_components"], own_space["njf"]["patience"]
         assert BlissConfig.recorded(own_space).digest() == "8becacac1d9a4daf"
         assert BlissConfig.recorded(own_space).calibration_components == 0
-        assert BlissConfig().residual_components == 32 and BlissConfig().calibration_components == 1000
+        assert BlissConfig().residual_components == 32 and BlissConfig().calibration_components == 200
         assert BlissConfig(deformer="none").calibration_components == 0  # no f: no pairs to learn it from
         # and a round recorded before f's training stopped early (sessions 18-19's defaults)
         every_epoch = BlissConfig().to_dict()
-        del every_epoch["njf"]["patience"], every_epoch["final_fit"]["calibration_made_pairs"]
-        every_epoch["final_fit"]["calibration_components"] = 200  # the default then
+        del every_epoch["njf"]["patience"]
         assert BlissConfig.recorded(every_epoch).digest() == "866c53a0cafa640d"
         assert BlissConfig.recorded(every_epoch).njf.patience is None and BlissConfig().njf.patience == 12
-        # and a round recorded before the calibration learned from pairs made of earlier rounds' registrations
-        # (sessions 20-22's defaults) keeps its digest and learns from the manual pairs alone
-        manual_pairs = BlissConfig().to_dict()
-        del manual_pairs["final_fit"]["calibration_made_pairs"]
-        manual_pairs["final_fit"]["calibration_components"] = 200
-        assert BlissConfig.recorded(manual_pairs).digest() == "a06a2508bec9d464"
-        assert BlissConfig.recorded(manual_pairs).final_fit.calibration_made_pairs == 0
+        # the pairs made from earlier rounds' registrations change the calibration, whose version keys the model;
+        # the digest does not see them, and a round recorded before them learns from the manual pairs alone
+        made = BlissConfig().to_dict()
+        del made["final_fit"]["calibration_made_pairs"]
+        assert BlissConfig.recorded(made).final_fit.calibration_made_pairs == 0
+        assert BlissConfig.recorded(made).digest() == BlissConfig().digest()
         assert BlissConfig().final_fit.calibration_made_pairs == 400
-        # the made pairs change the calibration, whose version keys the model; the digest does not see them
-        no_made = BlissConfig().replace(final_fit=FinalFitConfig(calibration_made_pairs=0))
-        assert no_made.digest() == BlissConfig().digest()
-        assert BlissConfig().digest() == "4379581a6ccbd1fa"
+        assert BlissConfig().digest() == "a06a2508bec9d464"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()
 

@@ -28,7 +28,7 @@ manual pair's pose, with that pair's scan moved onto it (`transferred_scan`: its
 kept, so no scanner model is needed), it is a scan whose body is known exactly. The round's model registers it as
 it registers any new scan, and the pair (registration, body) errs as the per-scan path errs on a body it has not
 seen. At paper scale, round-1 conditions, 60 eval scans: the calibration from the 200 manual pairs gives 1.076 cm
-centred; with 400 made pairs as well, 1.004 (docs/BENCHMARKS.md, "Pairs made from the round's registrations").
+centred; with 400 made pairs as well, 0.969 (docs/BENCHMARKS.md, "Pairs made from the round's registrations").
 
 Dimension letters: N registrations, V vertices, K components, D features, P scan points.
 """

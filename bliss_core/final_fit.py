@@ -109,7 +109,7 @@ class FinalFitConfig:
     """Beside the manual pairs, the calibration also learns from pairs made from registrations that earlier rounds
     accepted, this many at most (`calibration.made_scan`: each posed in a manual pair's pose and scanned with that
     pair's scan; round 1 has none). 0: the manual pairs alone (rounds recorded before). 400: round-1 conditions
-    at paper scale, 1.076 -> 1.00 cm centred on 60 eval scans (docs/BENCHMARKS.md, "Pairs made from the round's
+    at paper scale, 1.076 -> 0.969 cm centred on 60 eval scans (docs/BENCHMARKS.md, "Pairs made from the round's
     registrations"); each costs a registration."""
     laplacian_weight: float = 300.0
     """w_lap: smoothness of the offsets (larger: offsets vary more slowly over the surface)."""

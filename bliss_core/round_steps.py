@@ -278,8 +278,8 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
         made_registrations = _register_made_pairs(ws, number, template, cfg, made, model_version_, log or _LOG)
         registrations = np.concatenate([registrations, made_registrations])
         bodies += [m["body"] for m in made]
-    # each made body adds its own direction (400 made pairs at paper scale: 599 directions, 1.00 cm on the eval
-    # scans; 200 directions, 1.09, worse than the manual pairs alone: docs/BENCHMARKS.md)
+    # each made body adds its own direction (200 made pairs at paper scale: in 399 directions 1.00 cm on the eval
+    # scans; in the manual pairs' 200, 1.09, worse than those pairs alone: docs/BENCHMARKS.md)
     calibration = fit_calibration(registrations, np.array(bodies, np.float64),
                                   cfg.calibration_components + len(made))
     version = calibration.version if calibration.active else None

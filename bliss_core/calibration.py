@@ -46,6 +46,7 @@ from bliss_core.chamfer import ScanIndex
 from bliss_core.errors import BlissError, ConfigError
 from bliss_core.fit import FitModel
 from bliss_core.njf_inputs import correction_features
+from bliss_core.poisson import face_areas_normals
 from bliss_core.pose_correction import PoseCorrection, fit_pose_correction
 from bliss_core.register import pose_registration, refine
 from bliss_core.shape_space import ShapeSpace, Widening, fit_shape_space, project, widen_shape_space
@@ -187,9 +188,9 @@ def transferred_scan(points, donor_posed, body_posed, faces) -> np.ndarray:
     on_donor = np.einsum("pk,pki->pi", bary, donor_posed[faces[tri]])  # in float64, from the barycentrics
     offset = points - on_donor
 
-    def normals(verts):
-        n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+    def normals(verts):  # unit face normals
+        areas, n = face_areas_normals(verts, faces)
+        return n / np.maximum(2.0 * areas, 1e-20)[:, None]
 
     n_donor, n_body = normals(donor_posed)[tri], normals(body_posed)[tri]
     along = np.einsum("pi,pi->p", offset, n_donor)

@@ -50,6 +50,7 @@ from bliss_core.poisson import face_areas_normals
 from bliss_core.pose_correction import PoseCorrection, fit_pose_correction
 from bliss_core.register import pose_registration, refine
 from bliss_core.shape_space import ShapeSpace, Widening, fit_shape_space, project, widen_shape_space
+from bliss_core.threads import done_in_threads
 
 __all__ = ["Calibration", "CalibrationError", "CalibrationPair", "cross_fitted_registrations", "fit_calibration",
            "load_calibration", "made_scan", "save_calibration", "transferred_scan"]
@@ -131,13 +132,15 @@ class CalibrationPair:
     space: ShapeSpace | None = None
 
 
-def cross_fitted_registrations(model, pairs: list[CalibrationPair], known=None, on_registration=None) -> np.ndarray:
+def cross_fitted_registrations(model, pairs: list[CalibrationPair], known=None, on_registration=None,
+                               workers: int = 1) -> np.ndarray:
     """(N, V, 3): each pair's scan registered as a new scan would be by the round's `model` (`models.RoundModel`,
     its deformer the NJF trained on exactly these pairs): from its X0, by f with the pair's leave-one-out pose
     correction in place of f's own, and by the final fit in the space its X0 was fitted with, widened by the
     R_DEFORM registrations but its own (module doc). `known`: {scan_id: (V, 3)} registrations of these same
     pairs and model computed before (not fitted again); `on_registration(scan_id, verts)` is called with each
-    one fitted here, as it is done (so that a caller can keep them)."""
+    one fitted here, as it is done (so that a caller can keep them; from a worker thread when `workers` > 1:
+    the pairs are registered on up to that many threads)."""
     known = known or {}
     fit_model, cfg = model.fit_model, model.config
     features = np.array([correction_features(p.pose, p.x0, fit_model.space, cfg.njf) for p in pairs])
@@ -147,11 +150,9 @@ def cross_fitted_registrations(model, pairs: list[CalibrationPair], known=None, 
     deform_rows = {i: j for j, i in enumerate(i for i, p in enumerate(pairs) if p.space is None)}  # R_DEFORM's
     deform_verts = np.array([pairs[i].target for i in deform_rows], np.float64).reshape(-1, *fit_model.mean.shape)
     widening = Widening(fit_model.space, deform_verts, cfg.residual_components)
-    out = []
-    for i, pair in enumerate(pairs):
-        if pair.scan_id in known:
-            out.append(np.asarray(known[pair.scan_id], np.float64))
-            continue
+
+    def registered(i: int) -> np.ndarray:
+        pair = pairs[i]
         deformed = model.deformer.deform(model.template, pair.x0, pair.pose, pair.points)
         verts = deformed.verts - refit.evaluate(features[i]).reshape(-1, 3) + loo[i]
         if pair.space is None:  # the round's space, widened by the other R_DEFORM registrations
@@ -161,10 +162,15 @@ def cross_fitted_registrations(model, pairs: list[CalibrationPair], known=None, 
         final_model = fit_model if space is fit_model.space else FitModel(model.template, space, cfg.fit)
         refined = refine(final_model, verts, deformed.pose, pair.points, cfg.final_fit, model.offset_solver,
                          ScanIndex(pair.points), fallback=(pair.x0, pair.pose, pair.fit_chamfer_mm))
-        out.append(refined.verts)
         if on_registration is not None:
             on_registration(pair.scan_id, refined.verts)
-    return np.array(out).reshape(len(pairs), *fit_model.mean.shape)
+        return refined.verts
+
+    out = {i: np.asarray(known[p.scan_id], np.float64) for i, p in enumerate(pairs) if p.scan_id in known}
+    todo = [i for i in range(len(pairs)) if i not in out]
+    for j, verts in done_in_threads(registered, todo, workers):
+        out[todo[j]] = verts
+    return np.array([out[i] for i in range(len(pairs))]).reshape(len(pairs), *fit_model.mean.shape)
 
 
 def transferred_scan(points, donor_posed, body_posed, faces) -> np.ndarray:

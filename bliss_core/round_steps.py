@@ -26,6 +26,7 @@ from bliss_core.plan import RoundPlan, plan_round
 from bliss_core.round_store import (RoundPaths, load_candidate, load_npz, read_json, round_config, round_info,
                                     save_npz, sha256_arrays, utc_now, write_json)
 from bliss_core.selection import usable_pairs
+from bliss_core.threads import done_in_threads
 from bliss_core.workspace import check_workspace_template, workspace_template
 from bliss_core.workspace_repair import snapshot_round
 
@@ -272,7 +273,8 @@ def calibrate_registrations(ws, number: int, pairs: Sequence[dict], model_versio
             known[p.scan_id] = found[1]["verts"]
     registrations = cross_fitted_registrations(
         model, calibration_pairs, known,
-        lambda scan_id, verts: save_npz(paths.cross_fitted(scan_id), dict(scan_id=scan_id, inputs=key), verts=verts))
+        lambda scan_id, verts: save_npz(paths.cross_fitted(scan_id), dict(scan_id=scan_id, inputs=key), verts=verts),
+        workers=cfg.workers)
     bodies = [p.target for p in calibration_pairs]
     if made:
         made_registrations = _register_made_pairs(ws, number, template, cfg, made, model_version_, log or _LOG)
@@ -335,8 +337,8 @@ MADE_PAIRS_LOGGED = 50
 
 def _register_made_pairs(ws, number: int, template, cfg, made: list[dict], model_version_: str, log) -> np.ndarray:
     """(M, V, 3): each made pair's scan (`calibration.made_scan`) registered by round `number`'s model without
-    its calibration (version `model_version_`), as a new scan is. Each is kept as it is done
-    (rounds/<n>/calibration_made/, under that version and its donor): a crash resumes here."""
+    its calibration (version `model_version_`), as a new scan is, on the round's workers (threads). Each is kept
+    as it is done (rounds/<n>/calibration_made/, under that version and its donor): a crash resumes here."""
     from bliss_core.calibration import made_scan
     from bliss_core.models import load_round_model
     from bliss_core.register import register_points
@@ -345,22 +347,28 @@ def _register_made_pairs(ws, number: int, template, cfg, made: list[dict], model
     paths = RoundPaths.of(ws, number)
     model = load_round_model(template, paths.pca, paths.njf, cfg,
                              paths.final_space if cfg.residual_components else None)
-    out, fitted, t0 = [], 0, time.perf_counter()
-    for m in made:
-        expect = dict(scan_id=m["scan_id"], donor=m["donor"], model=model_version_)
-        found = load_candidate(paths.made_pair(m["scan_id"]), expect)
+    expected = [dict(scan_id=m["scan_id"], donor=m["donor"], model=model_version_) for m in made]
+    out = {}
+    for i, expect in enumerate(expected):
+        found = load_candidate(paths.made_pair(expect["scan_id"]), expect)
         if found:
-            out.append(found[1]["verts"])
-            continue
+            out[i] = found[1]["verts"]
+    todo = [i for i in range(len(made)) if i not in out]
+
+    def registered(i: int) -> np.ndarray:
+        m = made[i]
         points = made_scan(template, m["body"], m["donor_verts"], m["donor_pose"], load_scan(ws, m["donor"]))
         verts = register_points(model, points).verts
-        save_npz(paths.made_pair(m["scan_id"]), expect, verts=verts)
-        out.append(verts)
-        fitted += 1
+        save_npz(paths.made_pair(m["scan_id"]), expected[i], verts=verts)
+        return verts
+
+    t0 = time.perf_counter()
+    for fitted, (j, verts) in enumerate(done_in_threads(registered, todo, cfg.workers), start=1):
+        out[todo[j]] = verts
         if fitted % MADE_PAIRS_LOGGED == 0:
             log.info(f"round {number}: calibration pairs made from earlier rounds' registrations: {len(out)} of "
                      f"{len(made)} ({time.perf_counter() - t0:.0f} s)")
-    return np.array(out, np.float64).reshape(len(made), -1, 3)
+    return np.array([out[i] for i in range(len(made))], np.float64).reshape(len(made), -1, 3)
 
 
 def _inputs_key(inputs: dict) -> str:

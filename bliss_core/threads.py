@@ -1,11 +1,14 @@
 """Thread counts of the numerics: torch intra-op and BLAS threads are process settings; KD-tree (OpenMP)
-threads are per calling thread (`chamfer.kdtree_threads`, scoped)."""
+threads are per calling thread (`chamfer.kdtree_threads`, scoped). `done_in_threads` runs a step over many
+items on worker threads, as the rounds' task runner does (numpy, torch and open3d release the GIL)."""
 
 from __future__ import annotations
 
 import threading
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from typing import Callable, Iterator, Sequence
 
-__all__ = ["set_compute_threads"]
+__all__ = ["done_in_threads", "set_compute_threads"]
 
 _lock = threading.Lock()
 _blas: dict = {}
@@ -29,3 +32,21 @@ def set_compute_threads(n: int) -> None:
             _blas["n"] = n
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+
+
+def done_in_threads(step: Callable, items: Sequence, workers: int) -> Iterator[tuple[int, object]]:
+    """(index, step(items[index])) for every item, each as it is done, on up to `workers` threads (in order, on
+    the calling thread, with one). A step that raises stops the rest: what is running finishes, the error is
+    raised here, so a step that keeps its own result loses nothing that was done."""
+    if workers <= 1 or len(items) <= 1:
+        for index, item in enumerate(items):
+            yield index, step(item)
+        return
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(step, item): index for index, item in enumerate(items)}
+        try:
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+        finally:
+            for future in futures:
+                future.cancel()

@@ -313,11 +313,12 @@ def test_a_pair_from_r_pca_is_fitted_with_a_space_that_has_not_seen_it(tiny_work
 
 
 def test_learning_the_calibration_resumes_from_the_registrations_it_kept(tiny_workspace, tmp_path, template_file):
-    """Each cross-fitted registration is kept as it is done: after a crash only the missing ones are fitted."""
+    """Each cross-fitted registration is kept as it is done: after a crash only the missing ones are fitted. They
+    are fitted on the round's workers (two threads here), alike to one fitted alone."""
     from bliss_core.workspace import Workspace
 
     ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
-    cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF)).to_dict()
+    cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF, max_workers=2)).to_dict()
     plan = start_round.fn(str(ws), 1, cfg, template_file)
     rebuild_pca.fn(str(ws), 1, plan["r_pca"])
     pairs = [prepare_pair.fn(str(ws), 1, s) for s in plan["r_deform"][:2]]
@@ -337,7 +338,7 @@ def test_learning_the_calibration_resumes_from_the_registrations_it_kept(tiny_wo
     again = retrain_deformer.fn(str(ws), 1, pairs)
     assert again["model_version"] == model["model_version"] and read_json(paths.calibration_info) == info
     assert [k.stat().st_mtime_ns for k in kept[:2]] == stamps  # read back, not fitted again
-    np.testing.assert_array_equal(load_candidate(kept[2])[1]["verts"], lost)  # fitted again, alike
+    np.testing.assert_array_equal(load_candidate(kept[2])[1]["verts"], lost)  # fitted again, alone, alike
     # registrations of other inputs (another model, other pairs) are not taken for these
     np.savez(kept[0], meta=np.array('{"scan_id": "x", "inputs": "other"}'), verts=np.zeros_like(lost))
     paths.calibration_info.unlink()
@@ -398,12 +399,13 @@ def test_a_failed_fit_is_never_accepted():
 def test_round_2_calibrates_with_pairs_made_from_round_1s_registrations(tiny_workspace, tmp_path, template_file):
     """Round 2's calibration learns from the cross-fitted manual pairs and from a pair made of each registration
     round 1 accepted (posed as a manual pair, with its scan moved onto it); each made pair's registration is kept
-    as it is done and read back on resume. Round 1 has none to make."""
+    as it is done and read back on resume. They are registered on the round's workers (two threads here), alike to
+    one registered alone. Round 1 has none to make."""
     from bliss_core.round_steps import made_pair_bodies
     from bliss_core.workspace import Workspace
 
     ws = copy_workspace(tiny_workspace[0], tmp_path / "ws")
-    cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF, max_workers=1)).to_dict()
+    cfg = BlissConfig.from_dict(dict(k=8, njf=SMALL_NJF, max_workers=2)).to_dict()
 
     def learn(number, plan):
         rebuild_pca.fn(str(ws), number, plan["r_pca"])
@@ -417,11 +419,11 @@ def test_round_2_calibrates_with_pairs_made_from_round_1s_registrations(tiny_wor
     paths1 = RoundPaths.of(Workspace.open(ws), 1)
     assert read_json(paths1.calibration_info)["n_made"] == 0
     scores = [score_scan.fn(str(ws), 1, register_scan.fn(str(ws), 1, s)) for s in plan["pending"][:2]]
-    th = compute_threshold.fn(str(ws), 1, scores, 20.0, "paper")
+    th = compute_threshold.fn(str(ws), 1, scores, 20.0, "outliers")
     decisions = [prune_scan.fn(s, th["threshold_mm"]) for s in scores]
     commit_round.fn(str(ws), 1, plan, decisions, th, {"total": 1.0})
     accepted = sorted(d["scan_id"] for d in decisions if d["accepted"])
-    assert accepted
+    assert len(accepted) == 2  # both: two made pairs, registered side by side
 
     plan2 = start_round.fn(str(ws), 2, cfg, template_file)
     made = made_pair_bodies(Workspace.open(ws), 2, 400)
@@ -453,3 +455,11 @@ def test_round_2_calibrates_with_pairs_made_from_round_1s_registrations(tiny_wor
     again = retrain_deformer.fn(str(ws), 2, pairs)
     assert again["model_version"] == model["model_version"] and read_json(paths.calibration_info) == info
     assert kept.stat().st_mtime_ns == stamp
+    # one lost: registered again, alone, alike to the one registered beside the other
+    lost = paths.made_pair(made[-1]["scan_id"])
+    verts = load_candidate(lost)[1]["verts"]
+    lost.unlink()
+    paths.calibration_info.unlink()
+    paths.calibration.unlink(missing_ok=True)
+    assert retrain_deformer.fn(str(ws), 2, pairs)["model_version"] == model["model_version"]
+    np.testing.assert_array_equal(load_candidate(lost)[1]["verts"], verts)

@@ -138,12 +138,13 @@ def test_lbs_matches_anny_posing_through_from_anny(template, anny_bodies):
     assert np.percentile(err, 99) < 25.0
 
 
-def test_loading_is_fast_and_does_not_import_anny_or_torch(built_template):
-    code = ("import sys, time; t = time.perf_counter(); from bliss_core.template import load_template; "
-            f"load_template({str(template_path(DATA_ROOT))!r}); dt = time.perf_counter() - t; "
-            "assert 'anny' not in sys.modules and 'torch' not in sys.modules, sorted(sys.modules); print(dt)")
+def test_loading_does_not_import_anny_or_torch(built_template):
+    """What keeps loading fast (its time: benchmarks/bm_foundation.py, a fresh process)."""
+    code = ("import sys; from bliss_core.template import load_template; "
+            f"t = load_template({str(template_path(DATA_ROOT))!r}); "
+            "assert 'anny' not in sys.modules and 'torch' not in sys.modules, sorted(sys.modules); print(t.n_verts)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert float(out.stdout.strip()) < 1.0
+    assert int(out.stdout.strip()) == built_template[0].n_verts
 
 
 def test_cached_template_is_reused_and_inputs_change_the_digest(built_template):

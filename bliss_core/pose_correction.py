@@ -106,21 +106,35 @@ class _Ridge:
 
 
 def _nested_mse(F: np.ndarray, Y: np.ndarray, ridge_weights) -> float:
-    """MSE of the whole procedure (standardize, choose the weight by leave-one-out, fit) on each pair when it
-    is fitted without that pair (outer leave-one-out): the choice of the weight is part of what is measured.
-    Every step acts on Y (N, M) from the left, so Y is replaced by its coordinates in its own row space (N, <= N),
-    which keeps every residual's norm: the same MSE at N^2 instead of N * M per fold."""
-    gram_eigvals, gram_eigvecs = np.linalg.eigh(Y @ Y.T)
-    Y = gram_eigvecs * np.sqrt(np.clip(gram_eigvals, 0.0, None))  # Y = this @ Q with Q's rows orthonormal
-    errors = []
-    for i in range(len(Y)):
-        rest = np.arange(len(Y)) != i
-        ridge = _Ridge.of(F[rest])
-        lam, _ = ridge.select(Y[rest], ridge_weights)
-        predicted = 0.0 if lam is None else (ridge.predict(ridge.coefficients(Y[rest], lam), F[i:i + 1])[0]
-                                             + Y[rest].mean(0))
-        errors.append(float(((Y[i] - predicted) ** 2).sum()))
-    return float(np.mean(errors))
+    """MSE of the whole procedure (choose the weight by leave-one-out, fit) on each pair when it is fitted without
+    that pair (outer leave-one-out): the choice of the weight is part of what is measured.
+
+    The design is standardized once, on all N pairs (with the intercept unpenalized its mean drops out; the scale
+    of N - 1 pairs is N's to O(1/N)). Then each fold's inner leave-one-out is a leave-two-out of one ridge: with
+    the hat matrix H of a weight, R = I - H and the residuals r = R Y, pairs i and j fitted without both have the
+    residuals R[{i,j},{i,j}]^-1 (r_i, r_j). Only Gram matrices (N, N) of r are needed, so every fold of every
+    weight costs O(N^3) per weight in all, where refitting each fold costs O(N^3) per fold and weight (at
+    N = 1,000 about an hour here)."""
+    n = len(Y)
+    ridge = _Ridge.of(F)
+    gram = Y @ Y.T  # (N, N)
+    sq = np.diag(gram)
+    others = ~np.eye(n, dtype=bool)
+    best_inner = (sq.sum() - sq) / (n - 1)  # fold i's zero correction: the mean |Y_j|^2 of its N - 1 pairs
+    outer_error = sq.copy()  # and its error on pair i when it keeps zero
+    for lam in ridge_weights:
+        shrink = ridge.sv ** 2 / (ridge.sv ** 2 + lam)
+        R = np.eye(n) - (ridge.U * shrink) @ ridge.U.T - 1.0 / n  # I - H, the intercept's 11^T / N included
+        C = R @ gram @ R  # r r^T
+        d, c = np.diag(R), np.diag(C)
+        # |e_j|^2 of pair j in fold i: |R_ii r_j - R_ij r_i|^2 / (R_ii R_jj - R_ij^2)^2
+        num = d[:, None] ** 2 * c[None, :] - 2.0 * d[:, None] * R * C + R ** 2 * c[:, None]
+        det = d[:, None] * d[None, :] - R ** 2
+        inner = np.where(others, num / np.where(others, det, 1.0) ** 2, 0.0).sum(1) / (n - 1)
+        better = inner < best_inner
+        best_inner = np.where(better, inner, best_inner)
+        outer_error = np.where(better, c / d ** 2, outer_error)  # pair i's leave-one-out residual r_i / R_ii
+    return float(outer_error.mean())
 
 
 def fit_pose_correction(features, residuals, ridge_weights=RIDGE_WEIGHTS) -> PoseCorrection:

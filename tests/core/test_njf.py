@@ -520,6 +520,43 @@ def test_pose_correction_keeps_the_shape_it_can_predict_and_drops_a_shift_it_can
     assert np.abs(predicted.mean(axis=1) - shift.mean(axis=0)).max() < 0.1 * np.abs(shift).max()
 
 
+def _refitted_nested_mse(features, targets, weights):
+    """The nested check by brute force: every fold and every inner fold refitted (a ridge with an unpenalized
+    intercept on the features standardized on all pairs)."""
+    keep = features.std(0) > 1e-9
+    a = (features[:, keep] - features[:, keep].mean(0)) / features[:, keep].std(0)
+
+    def predict(train, row, lam):
+        x, y = a[train], targets[train]
+        xc, yc = x - x.mean(0), y - y.mean(0)
+        beta = np.linalg.solve(xc.T @ xc + lam * np.eye(x.shape[1]), xc.T @ yc)
+        return y.mean(0) + (a[row] - x.mean(0)) @ beta
+
+    n, errors = len(targets), []
+    for i in range(n):
+        rest = [j for j in range(n) if j != i]
+        best, choice = np.mean([(targets[j] ** 2).sum() for j in rest]), None  # zero correction
+        for lam in weights:
+            inner = np.mean([((targets[j] - predict([k for k in rest if k != j], j, lam)) ** 2).sum() for j in rest])
+            if inner < best:
+                best, choice = inner, lam
+        predicted = 0.0 if choice is None else predict(rest, i, choice)
+        errors.append(((targets[i] - predicted) ** 2).sum())
+    return float(np.mean(errors))
+
+
+@pytest.mark.parametrize("signal", [0.0, 0.3, 3.0])
+def test_the_nested_check_is_every_fold_refitted(signal):
+    """`_nested_mse`'s leave-two-out form (one hat matrix a weight) gives what refitting every fold gives."""
+    rng = np.random.default_rng(5)
+    features = rng.standard_normal((14, 5)) * np.array([0.1, 1.0, 3.0, 1.0, 10.0])
+    features[:, 3] = 0.7  # constant: no weight
+    targets = signal * features @ rng.standard_normal((5, 8)) + rng.standard_normal((14, 8))
+    expected = _refitted_nested_mse(features, targets, pose_correction.RIDGE_WEIGHTS)
+    assert pose_correction._nested_mse(features, targets, pose_correction.RIDGE_WEIGHTS) == pytest.approx(expected,
+                                                                                                      rel=1e-9)
+
+
 def posed_pairs(system: po.PoissonSystem, n: int, n_joints: int = 3):
     """n pairs (x0, scan, target, pose): the target is X0 scaled along x by 1 + 0.3 x (the second joint's
     first angle), a shape error that follows the pose."""

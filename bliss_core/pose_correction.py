@@ -100,10 +100,6 @@ class _Ridge:
         """(R, M): the solution for targets Y (N, M) with weight lam (intercept: Y's mean)."""
         return (self.sv / (self.sv ** 2 + lam))[:, None] * (self.U.T @ (Y - Y.mean(0)))
 
-    def predict(self, coefficients: np.ndarray, F: np.ndarray) -> np.ndarray:
-        z = np.where(np.isfinite(self.scale), (F - self.mean) / np.where(np.isfinite(self.scale), self.scale, 1), 0)
-        return (z @ self.Vt.T) @ coefficients
-
 
 def _nested_mse(F: np.ndarray, Y: np.ndarray, ridge_weights) -> float:
     """MSE of the whole procedure (choose the weight by leave-one-out, fit) on each pair when it is fitted without
@@ -112,9 +108,9 @@ def _nested_mse(F: np.ndarray, Y: np.ndarray, ridge_weights) -> float:
     The design is standardized once, on all N pairs (with the intercept unpenalized its mean drops out; the scale
     of N - 1 pairs is N's to O(1/N)). Then each fold's inner leave-one-out is a leave-two-out of one ridge: with
     the hat matrix H of a weight, R = I - H and the residuals r = R Y, pairs i and j fitted without both have the
-    residuals R[{i,j},{i,j}]^-1 (r_i, r_j). Only Gram matrices (N, N) of r are needed, so every fold of every
-    weight costs O(N^3) per weight in all, where refitting each fold costs O(N^3) per fold and weight (at
-    N = 1,000 about an hour here)."""
+    residuals R[{i,j},{i,j}]^-1 (r_i, r_j). Only Gram matrices (N, N) of r are needed: all the folds of a weight
+    cost O(N^3) together, where refitting each fold costs O(N^3) a fold (at N = 600, 330 s -> 14 s for a
+    calibration: docs/BENCHMARKS.md, "Made pairs at k = 11")."""
     n = len(Y)
     ridge = _Ridge.of(F)
     gram = Y @ Y.T  # (N, N)

@@ -105,13 +105,13 @@ class FinalFitConfig:
     The directions: this many at most for the manual pairs, and one more for each made pair
     (`calibration_made_pairs`; at most one per pair in all). 200: all there are at paper scale (199); 0: none
     (rounds recorded before). Measured in docs/BENCHMARKS.md, "The calibration of the registrations"."""
-    calibration_made_pairs: int = 400
+    calibration_made_pairs: int = 1000
     """Beside the manual pairs, the calibration also learns from pairs made from registrations that earlier rounds
     accepted, this many at most (`calibration.made_scan`: each posed in a manual pair's pose and scanned with that
-    pair's scan; round 1 has none). 0: the manual pairs alone (rounds recorded before). 400: round 2 at paper
-    scale, k = 11, 1.082 -> 0.935 cm centred on the 229 eval scans; all there are (795-895) gained 0.013 cm more
-    on one arm of two (docs/BENCHMARKS.md, "Pairs made from the round's registrations" and "Made pairs at
-    k = 11"); each costs a registration."""
+    pair's scan; round 1 has none). 0: the manual pairs alone (rounds recorded before). 1000: all there are at
+    paper scale (790-895 in round 2); there, at k = 11, the registration goes 1.082 -> 0.935 cm centred on the 229
+    eval scans with 400 and 0.910 with all 790 (docs/BENCHMARKS.md, "Pairs made from the round's registrations"
+    and "Made pairs at k = 11"); each costs a registration."""
     laplacian_weight: float = 300.0
     """w_lap: smoothness of the offsets (larger: offsets vary more slowly over the surface)."""
     offset_weight: float = 0.01

@@ -168,7 +168,7 @@ class TestBlissConfig:
         del made["final_fit"]["calibration_made_pairs"]
         assert BlissConfig.recorded(made).final_fit.calibration_made_pairs == 0
         assert BlissConfig.recorded(made).digest() == BlissConfig().digest()
-        assert BlissConfig().final_fit.calibration_made_pairs == 400
+        assert BlissConfig().final_fit.calibration_made_pairs == 1000
         assert BlissConfig().digest() == "a06a2508bec9d464"
         assert BlissConfig().final_fit.enabled and BlissConfig.recorded(BlissConfig().to_dict()) == BlissConfig()
         assert BlissConfig.from_dict({"final_fit": {"laplacian_weight": 30.0}}).digest() != BlissConfig().digest()

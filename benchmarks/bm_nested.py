@@ -46,7 +46,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     print("# machine:", machine())
-    from bliss_core.pose_correction import RIDGE_WEIGHTS, _nested_mse
+    from bliss_core.pose_correction import RIDGE_WEIGHTS, _nested_mse, _Ridge
     from bliss_core.threads import set_compute_threads
 
     set_compute_threads(1)  # as a round's worker runs it
@@ -61,7 +61,7 @@ def main() -> None:
             slow = refitted_nested_mse(F, Y, RIDGE_WEIGHTS)
             slow_s.append(time.perf_counter() - t)
             t = time.perf_counter()
-            fast = _nested_mse(F, Y, RIDGE_WEIGHTS)
+            fast = _nested_mse(_Ridge.of(F), Y, RIDGE_WEIGHTS)
             fast_s.append(time.perf_counter() - t)
         zero = float((Y ** 2).sum(1).mean())
         print(f"N {n}: every fold refitted median {median(slow_s):.3f} s, one hat matrix a weight median "

@@ -168,8 +168,8 @@ def cross_fitted_registrations(model, pairs: list[CalibrationPair], known=None, 
 
     out = {i: np.asarray(known[p.scan_id], np.float64) for i, p in enumerate(pairs) if p.scan_id in known}
     todo = [i for i in range(len(pairs)) if i not in out]
-    for j, verts in done_in_threads(registered, todo, workers):
-        out[todo[j]] = verts
+    for i, verts in done_in_threads(registered, todo, workers):
+        out[i] = verts
     return np.array([out[i] for i in range(len(pairs))]).reshape(len(pairs), *fit_model.mean.shape)
 
 

@@ -101,18 +101,17 @@ class _Ridge:
         return (self.sv / (self.sv ** 2 + lam))[:, None] * (self.U.T @ (Y - Y.mean(0)))
 
 
-def _nested_mse(F: np.ndarray, Y: np.ndarray, ridge_weights) -> float:
+def _nested_mse(ridge: _Ridge, Y: np.ndarray, ridge_weights) -> float:
     """MSE of the whole procedure (choose the weight by leave-one-out, fit) on each pair when it is fitted without
     that pair (outer leave-one-out): the choice of the weight is part of what is measured.
 
-    The design is standardized once, on all N pairs (with the intercept unpenalized its mean drops out; the scale
-    of N - 1 pairs is N's to O(1/N)). Then each fold's inner leave-one-out is a leave-two-out of one ridge: with
+    `ridge`: the design of all N pairs, standardized once (with the intercept unpenalized its mean drops out; the
+    scale of N - 1 pairs is N's to O(1/N)). Then each fold's inner leave-one-out is a leave-two-out of one ridge: with
     the hat matrix H of a weight, R = I - H and the residuals r = R Y, pairs i and j fitted without both have the
     residuals R[{i,j},{i,j}]^-1 (r_i, r_j). Only Gram matrices (N, N) of r are needed: all the folds of a weight
     cost O(N^3) together, where refitting each fold costs O(N^3) a fold (at N = 600, 330 s -> 14 s for a
     calibration: docs/BENCHMARKS.md, "Made pairs at k = 11")."""
     n = len(Y)
-    ridge = _Ridge.of(F)
     gram = Y @ Y.T  # (N, N)
     sq = np.diag(gram)
     others = ~np.eye(n, dtype=bool)
@@ -156,7 +155,7 @@ def fit_pose_correction(features, residuals, ridge_weights=RIDGE_WEIGHTS) -> Pos
     weights, loo_residuals = {}, {}
     for name, target in parts.items():
         lam, loo_residual = ridge.select(target, ridge_weights)
-        if lam is not None and _nested_mse(F, target, ridge_weights) < float((target ** 2).sum(1).mean()):
+        if lam is not None and _nested_mse(ridge, target, ridge_weights) < float((target ** 2).sum(1).mean()):
             weights[name], loo_residuals[name] = lam, loo_residual
     if not weights:
         return zero

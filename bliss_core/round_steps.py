@@ -363,8 +363,8 @@ def _register_made_pairs(ws, number: int, template, cfg, made: list[dict], model
         return verts
 
     t0 = time.perf_counter()
-    for fitted, (j, verts) in enumerate(done_in_threads(registered, todo, cfg.workers), start=1):
-        out[todo[j]] = verts
+    for fitted, (i, verts) in enumerate(done_in_threads(registered, todo, cfg.workers), start=1):
+        out[i] = verts
         if fitted % MADE_PAIRS_LOGGED == 0:
             log.info(f"round {number}: calibration pairs made from earlier rounds' registrations: {len(out)} of "
                      f"{len(made)} ({time.perf_counter() - t0:.0f} s)")

@@ -34,16 +34,16 @@ def set_compute_threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
-def done_in_threads(step: Callable, items: Sequence, workers: int) -> Iterator[tuple[int, object]]:
-    """(index, step(items[index])) for every item, each as it is done, on up to `workers` threads (in order, on
+def done_in_threads(step: Callable, items: Sequence, workers: int) -> Iterator[tuple[object, object]]:
+    """(item, step(item)) for every one of `items`, each as it is done, on up to `workers` threads (in order, on
     the calling thread, with one). A step that raises stops the rest: what is running finishes, the error is
     raised here, so a step that keeps its own result loses nothing that was done."""
     if workers <= 1 or len(items) <= 1:
-        for index, item in enumerate(items):
-            yield index, step(item)
+        for item in items:
+            yield item, step(item)
         return
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(step, item): index for index, item in enumerate(items)}
+        futures = {pool.submit(step, item): item for item in items}
         try:
             for future in as_completed(futures):
                 yield futures[future], future.result()

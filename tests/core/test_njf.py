@@ -553,8 +553,9 @@ def test_the_nested_check_is_every_fold_refitted(signal):
     features[:, 3] = 0.7  # constant: no weight
     targets = signal * features @ rng.standard_normal((5, 8)) + rng.standard_normal((14, 8))
     expected = _refitted_nested_mse(features, targets, pose_correction.RIDGE_WEIGHTS)
-    assert pose_correction._nested_mse(features, targets, pose_correction.RIDGE_WEIGHTS) == pytest.approx(expected,
-                                                                                                      rel=1e-9)
+    ridge = pose_correction._Ridge.of(features)
+    assert pose_correction._nested_mse(ridge, targets, pose_correction.RIDGE_WEIGHTS) == pytest.approx(expected,
+                                                                                                   rel=1e-9)
 
 
 def posed_pairs(system: po.PoissonSystem, n: int, n_joints: int = 3):

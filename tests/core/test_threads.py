@@ -9,7 +9,7 @@ from bliss_core.threads import done_in_threads
 
 
 @pytest.mark.parametrize("workers", [1, 3])
-def test_every_item_is_done_once_and_named_by_its_index(workers):
+def test_every_item_is_done_once_and_comes_back_with_its_result(workers):
     seen = []
 
     def step(x):
